@@ -1,0 +1,263 @@
+"""Layers with PyTorch's exact semantics, in NHWC.
+
+Parameter names follow a fixed rule so that ``mono_vifi_jax.weights`` can map a
+PyTorch state dict onto a Flax variable tree mechanically:
+
+=====================  ==========================  ===============================
+layer                  Flax leaves                 PyTorch keys
+=====================  ==========================  ===============================
+``Conv2d``             ``kernel`` [kh,kw,I/g,O],   ``weight`` [O,I/g,kh,kw],
+                       ``bias`` [O]                ``bias``
+``ConvTranspose2d``    ``transpose_kernel``        ``weight`` [I,O,kh,kw], ``bias``
+                       [kh,kw,I,O], ``bias``
+``nn.Dense``           ``kernel`` [I,O], ``bias``  ``weight`` [O,I], ``bias``
+``BatchNorm``          params ``scale``, ``bias``; ``weight``, ``bias``,
+                       batch_stats ``mean``,       ``running_mean``,
+                       ``var``                     ``running_var``
+``PReLU``              ``alpha`` [C]               ``weight`` [C]
+=====================  ==========================  ===============================
+
+Module names mirror the PyTorch attribute names, so the dotted path of a Flax
+module equals the key prefix of the corresponding PyTorch module.
+"""
+
+import math
+from typing import Any, Optional, Sequence, Tuple, Union
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+Array = jax.Array
+Dtype = Any
+IntPair = Union[int, Tuple[int, int]]
+
+
+def _pair(v: IntPair) -> Tuple[int, int]:
+  return (v, v) if isinstance(v, int) else (int(v[0]), int(v[1]))
+
+
+def torch_uniform_init(fan_in: int):
+  """PyTorch's default Conv/Linear init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+
+  (``kaiming_uniform_(a=sqrt(5))`` for weights reduces to this bound, and so
+  does the default bias init.)
+  """
+  bound = 1.0 / math.sqrt(max(fan_in, 1))
+
+  def init(key, shape, dtype=jnp.float32):
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+  return init
+
+
+def kaiming_normal_fan_out(key, shape, dtype=jnp.float32):
+  """torchvision ResNet's conv init: N(0, 2 / fan_out) for an HWIO kernel."""
+  kh, kw, _, out = shape
+  std = math.sqrt(2.0 / (kh * kw * out))
+  return std * jax.random.normal(key, shape, dtype)
+
+
+class Conv2d(nn.Module):
+  """``torch.nn.Conv2d`` in NHWC with symmetric explicit padding.
+
+  Attributes:
+    features: output channels.
+    kernel_size, stride, padding, dilation: as in PyTorch (ints or pairs).
+      ``padding`` is applied symmetrically (never Flax's asymmetric ``SAME``).
+    groups: ``feature_group_count`` (``groups == in_channels`` is depthwise).
+    use_bias: whether a bias is added.
+    padding_mode: ``"zeros"`` or ``"reflect"`` (numpy ``reflect``: the edge pixel
+      is not repeated, as ``nn.ReflectionPad2d``).
+    kernel_init: defaults to PyTorch's uniform init.
+    dtype: computation dtype (parameters stay float32).
+  """
+  features: int
+  kernel_size: IntPair = 3
+  stride: IntPair = 1
+  padding: IntPair = 0
+  dilation: IntPair = 1
+  groups: int = 1
+  use_bias: bool = True
+  padding_mode: str = "zeros"
+  kernel_init: Optional[Any] = None
+  dtype: Optional[Dtype] = None
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    kh, kw = _pair(self.kernel_size)
+    ph, pw = _pair(self.padding)
+    in_ch = x.shape[-1]
+    if in_ch % self.groups:
+      raise ValueError(f"{self.name}: {in_ch} input channels not divisible by groups={self.groups}")
+    fan_in = (in_ch // self.groups) * kh * kw
+    init = self.kernel_init or torch_uniform_init(fan_in)
+    kernel = self.param("kernel", init, (kh, kw, in_ch // self.groups, self.features))
+    dtype = self.dtype or x.dtype
+    if self.padding_mode == "reflect" and (ph or pw):
+      x = jnp.pad(x, ((0, 0), (ph, ph), (pw, pw), (0, 0)), mode="reflect")
+      pads = ((0, 0), (0, 0))
+    elif self.padding_mode in ("zeros", "reflect"):
+      pads = ((ph, ph), (pw, pw))
+    else:
+      raise ValueError(f"unknown padding_mode {self.padding_mode!r}")
+    y = lax.conv_general_dilated(
+        x.astype(dtype), kernel.astype(dtype), window_strides=_pair(self.stride), padding=pads,
+        rhs_dilation=_pair(self.dilation), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        feature_group_count=self.groups, precision=lax.Precision.HIGHEST)
+    if self.use_bias:
+      bias = self.param("bias", torch_uniform_init(fan_in), (self.features,))
+      y = y + bias.astype(dtype)
+    return y
+
+
+class ConvTranspose2d(nn.Module):
+  """``torch.nn.ConvTranspose2d`` (``output_padding=0``, ``groups=1``) in NHWC.
+
+  The transposed convolution is a stride-1 convolution of the input dilated by
+  ``stride``, padded by ``dilation·(k−1)−padding`` per side, with the spatially
+  flipped kernel. For k=4, s=2, p=1 the output is exactly 2× the input.
+
+  The ``transpose_kernel`` leaf is PyTorch's ``[I, O, kh, kw]`` weight transposed
+  to ``[kh, kw, I, O]`` (not flipped: the flip happens here).
+  """
+  features: int
+  kernel_size: IntPair = 4
+  stride: IntPair = 2
+  padding: IntPair = 1
+  use_bias: bool = True
+  dtype: Optional[Dtype] = None
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    kh, kw = _pair(self.kernel_size)
+    ph, pw = _pair(self.padding)
+    in_ch = x.shape[-1]
+    # PyTorch computes fan_in from weight.size(1) * kh * kw = out_channels * k * k.
+    fan_in = self.features * kh * kw
+    kernel = self.param("transpose_kernel", torch_uniform_init(fan_in), (kh, kw, in_ch, self.features))
+    dtype = self.dtype or x.dtype
+    y = lax.conv_general_dilated(
+        x.astype(dtype), jnp.flip(kernel, (0, 1)).astype(dtype), window_strides=(1, 1),
+        padding=((kh - 1 - ph, kh - 1 - ph), (kw - 1 - pw, kw - 1 - pw)),
+        lhs_dilation=_pair(self.stride), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=lax.Precision.HIGHEST)
+    if self.use_bias:
+      y = y + self.param("bias", torch_uniform_init(fan_in), (self.features,)).astype(dtype)
+    return y
+
+
+class BatchNorm(nn.Module):
+  """``torch.nn.BatchNorm2d`` over the channel (last) axis.
+
+  Training mode (``use_running_average=False``) normalises with the biased batch
+  variance and updates ``running = (1 − momentum)·running + momentum·batch`` where
+  the variance fed to the update is the *unbiased* one (×n/(n−1)), as PyTorch
+  does and Flax's ``nn.BatchNorm`` does not. Under ``jax.jit`` with a batch
+  sharded over devices the statistics are those of the global batch
+  (SyncBatchNorm semantics). Statistics are computed in float32.
+  """
+  use_running_average: Optional[bool] = None
+  momentum: float = 0.1
+  epsilon: float = 1e-5
+  dtype: Optional[Dtype] = None
+
+  @nn.compact
+  def __call__(self, x: Array, use_running_average: Optional[bool] = None) -> Array:
+    use_ra = nn.merge_param("use_running_average", self.use_running_average, use_running_average)
+    c = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones, (c,))
+    bias = self.param("bias", nn.initializers.zeros, (c,))
+    ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+    ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+    xf = x.astype(jnp.float32)
+    if use_ra:
+      mean, var = ra_mean.value, ra_var.value
+    else:
+      axes = tuple(range(x.ndim - 1))
+      mean = jnp.mean(xf, axes)
+      var = jnp.mean(jnp.square(xf - mean), axes)
+      if not self.is_initializing():
+        n = xf.size // c
+        unbiased = var * (n / max(n - 1, 1))
+        ra_mean.value = (1 - self.momentum) * ra_mean.value + self.momentum * mean
+        ra_var.value = (1 - self.momentum) * ra_var.value + self.momentum * unbiased
+    y = (xf - mean) * lax.rsqrt(var + self.epsilon) * scale + bias
+    return y.astype(self.dtype or x.dtype)
+
+
+class PReLU(nn.Module):
+  """Per-channel ``torch.nn.PReLU(C)``: ``max(0, x) + alpha_c · min(0, x)``."""
+  init_value: float = 0.25
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    alpha = self.param("alpha", nn.initializers.constant(self.init_value), (x.shape[-1],))
+    return jnp.where(x >= 0, x, alpha.astype(x.dtype) * x)
+
+
+class Conv3x3(nn.Module):
+  """Reflection pad 1 + 3×3 conv with bias (monodepth2's ``Conv3x3``).
+
+  PyTorch keys: ``<name>.conv.{weight,bias}``.
+  """
+  features: int
+  dtype: Optional[Dtype] = None
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    return Conv2d(self.features, 3, padding=1, padding_mode="reflect", dtype=self.dtype, name="conv")(x)
+
+
+class ConvBlock(nn.Module):
+  """``Conv3x3`` + ELU (monodepth2's ``ConvBlock``). Keys ``<name>.conv.conv.*``."""
+  features: int
+  dtype: Optional[Dtype] = None
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    return nn.elu(Conv3x3(self.features, dtype=self.dtype, name="conv")(x))
+
+
+class ConvBlock1x1(nn.Module):
+  """1×1 conv with bias + ELU. Keys ``<name>.conv.conv.*`` (a ``Conv1x1`` wrapper)."""
+  features: int
+  dtype: Optional[Dtype] = None
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    return nn.elu(Conv1x1(self.features, dtype=self.dtype, name="conv")(x))
+
+
+class Conv1x1(nn.Module):
+  """1×1 conv with bias. Keys ``<name>.conv.{weight,bias}``."""
+  features: int
+  dtype: Optional[Dtype] = None
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    return Conv2d(self.features, 1, dtype=self.dtype, name="conv")(x)
+
+
+def max_pool_3x3_s2(x: Array) -> Array:
+  """``nn.MaxPool2d(3, stride=2, padding=1)``: the padding is −inf."""
+  return lax.reduce_window(x, -jnp.inf, lax.max, (1, 3, 3, 1), (1, 2, 2, 1),
+                           ((0, 0), (1, 1), (1, 1), (0, 0)))
+
+
+def avg_pool_3x3_s2(x: Array) -> Array:
+  """``nn.AvgPool2d(3, stride=2, padding=1)`` with ``count_include_pad=True`` (÷9)."""
+  s = lax.reduce_window(x, 0.0, lax.add, (1, 3, 3, 1), (1, 2, 2, 1),
+                        ((0, 0), (1, 1), (1, 1), (0, 0)))
+  return s / 9.0
+
+
+def normalize_image(x: Array) -> Array:
+  """The depth and pose encoders' input normalisation ``(x − 0.45) / 0.225``."""
+  return (x - 0.45) / 0.225
+
+
+def seq_names(prefix: str, n: int) -> Sequence[str]:
+  """``prefix.0 … prefix.(n−1)``: names of an ``nn.Sequential``/``ModuleList``."""
+  return [f"{prefix}.{i}" for i in range(n)]

@@ -1,0 +1,235 @@
+"""Bilinear sampling, flow warping and resizing, with PyTorch's exact semantics.
+
+Conventions used throughout this module:
+
+* Images are NHWC, ``[B, H, W, C]``, float.
+* Pixel coordinates put the *centre* of pixel ``(row i, column j)`` at
+  ``(x, y) = (j, i)``. The last axis of every coordinate array is ``(x, y)``:
+  x is the column (horizontal), y the row (vertical).
+* ``padding_mode="border"`` clamps the sample *position* to
+  ``[0, W - 1] x [0, H - 1]`` before interpolating (as ``grid_sample`` does), so
+  an out-of-range sample repeats the edge. ``padding_mode="zeros"`` treats every
+  tap outside the image as 0.
+* ``align_corners`` only matters where coordinates are *normalised* to
+  ``[-1, 1]`` (``grid_sample``) or where sizes change (``resize_bilinear``); it
+  has the meaning it has in PyTorch.
+
+Everything is a pure function of arrays: jit-, vmap- and grad-friendly.
+"""
+
+from typing import Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+PADDING_MODES = ("border", "zeros")
+
+
+def _gather(img: Array, ix: Array, iy: Array) -> Array:
+  """img[b, iy, ix, :] for integer index maps of shape [B, h, w]."""
+  b, hh, ww, c = img.shape
+  flat = img.reshape(b, hh * ww, c)
+  idx = (iy * ww + ix).reshape(b, -1, 1)
+  out = jnp.take_along_axis(flat, idx, axis=1)
+  return out.reshape(ix.shape + (c,))
+
+
+def bilinear_sample(img: Array, xy: Array, padding_mode: str = "border") -> Array:
+  """Samples ``img`` bilinearly at pixel coordinates.
+
+  Args:
+    img: ``[B, H, W, C]`` image.
+    xy: ``[B, h, w, 2]`` sample positions in pixels, ``(x, y)`` order, with the
+      centre of pixel ``(i, j)`` at ``(j, i)``.
+    padding_mode: ``"border"`` (clamp the position to the image) or ``"zeros"``
+      (taps outside the image read 0).
+
+  Returns:
+    ``[B, h, w, C]`` samples, in the dtype of ``img``.
+  """
+  if padding_mode not in PADDING_MODES:
+    raise ValueError(f"padding_mode must be one of {PADDING_MODES}, got {padding_mode!r}")
+  _, hh, ww, _ = img.shape
+  ct = jnp.promote_types(xy.dtype, jnp.float32)  # float32, or float64 under x64.
+  x = xy[..., 0].astype(ct)
+  y = xy[..., 1].astype(ct)
+  if padding_mode == "border":
+    x = jnp.clip(x, 0.0, ww - 1.0)
+    y = jnp.clip(y, 0.0, hh - 1.0)
+  x0 = jnp.floor(x)
+  y0 = jnp.floor(y)
+  wx1 = x - x0
+  wy1 = y - y0
+  wx0 = 1.0 - wx1
+  wy0 = 1.0 - wy1
+  x0i = x0.astype(jnp.int32)
+  y0i = y0.astype(jnp.int32)
+  out = 0.0
+  for dx, wx in ((0, wx0), (1, wx1)):
+    for dy, wy in ((0, wy0), (1, wy1)):
+      xi = x0i + dx
+      yi = y0i + dy
+      valid = (xi >= 0) & (xi <= ww - 1) & (yi >= 0) & (yi <= hh - 1)
+      tap = _gather(img, jnp.clip(xi, 0, ww - 1), jnp.clip(yi, 0, hh - 1))
+      weight = jnp.where(valid, wx * wy, 0.0)
+      out = out + tap * weight[..., None].astype(img.dtype)
+  return out.astype(img.dtype)
+
+
+def normalized_to_pixel(grid: Array, height: int, width: int, align_corners: bool) -> Array:
+  """Maps ``grid_sample`` coordinates in ``[-1, 1]`` to pixel coordinates.
+
+  ``align_corners=True``: -1 and 1 are the centres of the corner pixels.
+  ``align_corners=False``: -1 and 1 are the outer edges of the corner pixels.
+  """
+  ct = jnp.promote_types(grid.dtype, jnp.float32)
+  size = jnp.array([width, height], ct)
+  g = grid.astype(ct)
+  if align_corners:
+    return (g + 1.0) * 0.5 * (size - 1.0)
+  return ((g + 1.0) * size - 1.0) * 0.5
+
+
+def grid_sample(img: Array, grid: Array, padding_mode: str = "border",
+                align_corners: bool = True) -> Array:
+  """``torch.nn.functional.grid_sample(mode="bilinear")`` in NHWC.
+
+  Args:
+    img: ``[B, H, W, C]``.
+    grid: ``[B, h, w, 2]`` normalised ``(x, y)`` coordinates in ``[-1, 1]``.
+    padding_mode: ``"border"`` or ``"zeros"``.
+    align_corners: PyTorch's flag (see ``normalized_to_pixel``).
+
+  Returns:
+    ``[B, h, w, C]``.
+  """
+  _, hh, ww, _ = img.shape
+  return bilinear_sample(img, normalized_to_pixel(grid, hh, ww, align_corners), padding_mode)
+
+
+def pixel_grid(height: int, width: int) -> Array:
+  """``[H, W, 2]`` array holding ``(x, y) = (j, i)`` at pixel ``(i, j)``."""
+  ys, xs = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32),
+                        jnp.arange(width, dtype=jnp.float32), indexing="ij")
+  return jnp.stack([xs, ys], axis=-1)
+
+
+def flow_warp(img: Array, flow: Array) -> Array:
+  """Backward warp: ``out[i, j] = img at (j + flow_x[i, j], i + flow_y[i, j])``.
+
+  This is IFRNet's ``warp`` (``grid_sample`` with bilinear, border padding and
+  ``align_corners=True`` on a normalised base grid), written in pixels.
+
+  Args:
+    img: ``[B, H, W, C]``.
+    flow: ``[B, H, W, 2]`` displacement in pixels, channel 0 horizontal (x),
+      channel 1 vertical (y).
+
+  Returns:
+    ``[B, H, W, C]``.
+  """
+  _, hh, ww, _ = img.shape
+  return bilinear_sample(img, pixel_grid(hh, ww) + flow, "border")
+
+
+def _linear_taps(in_size: int, out_size: int, align_corners: bool):
+  """Source indices and weights of PyTorch's 1-D linear interpolation."""
+  dst = jnp.arange(out_size, dtype=jnp.float32)
+  if align_corners:
+    scale = (in_size - 1) / (out_size - 1) if out_size > 1 else 0.0
+    src = dst * scale
+  else:
+    src = (dst + 0.5) * (in_size / out_size) - 0.5
+    src = jnp.maximum(src, 0.0)  # PyTorch clamps negative source positions to 0.
+  i0 = jnp.minimum(jnp.floor(src).astype(jnp.int32), in_size - 1)
+  i1 = jnp.minimum(i0 + 1, in_size - 1)
+  lam = src - i0.astype(jnp.float32)
+  return i0, i1, lam
+
+
+def resize_bilinear(x: Array, size: Tuple[int, int], align_corners: bool = False) -> Array:
+  """``F.interpolate(mode="bilinear", antialias=False)`` by output size, NHWC.
+
+  Separable linear interpolation with PyTorch's source-index rule:
+  ``src = (dst + 0.5) * in / out - 0.5`` (clamped at 0) for
+  ``align_corners=False``, ``src = dst * (in - 1) / (out - 1)`` for ``True``.
+  No antialiasing when downsampling (unlike ``jax.image.resize``'s default), so
+  a ×0.5 resize with ``align_corners=False`` is the mean of each 2×2 block.
+
+  Args:
+    x: ``[B, H, W, C]``.
+    size: ``(out_h, out_w)``.
+    align_corners: PyTorch's flag.
+
+  Returns:
+    ``[B, out_h, out_w, C]``.
+  """
+  out_h, out_w = int(size[0]), int(size[1])
+  _, in_h, in_w, _ = x.shape
+  if (out_h, out_w) == (in_h, in_w):
+    return x
+  y0, y1, ly = _linear_taps(in_h, out_h, align_corners)
+  x0, x1, lx = _linear_taps(in_w, out_w, align_corners)
+  ly = ly.astype(x.dtype)[None, :, None, None]
+  lx = lx.astype(x.dtype)[None, None, :, None]
+  rows = jnp.take(x, y0, axis=1) * (1 - ly) + jnp.take(x, y1, axis=1) * ly
+  return jnp.take(rows, x0, axis=2) * (1 - lx) + jnp.take(rows, x1, axis=2) * lx
+
+
+def upsample_nearest(x: Array, factor: int = 2) -> Array:
+  """Nearest upsampling by an integer factor (``F.interpolate(scale_factor=s)``).
+
+  For integer factors PyTorch's ``floor(dst / s)`` rule is exactly a repeat.
+  """
+  return jnp.repeat(jnp.repeat(x, factor, axis=1), factor, axis=2)
+
+
+def resize_nearest(x: Array, size: Tuple[int, int]) -> Array:
+  """PyTorch's legacy ``mode="nearest"`` resize: ``src = floor(dst * in / out)``.
+
+  Differs from ``jax.image.resize(method="nearest")`` (half-pixel centres) when
+  downsampling by a non-integer factor, e.g. Make3D's 21×305 ground-truth grid.
+  """
+  out_h, out_w = int(size[0]), int(size[1])
+  _, in_h, in_w, _ = x.shape
+  iy = jnp.minimum(jnp.floor(jnp.arange(out_h) * (in_h / out_h)).astype(jnp.int32), in_h - 1)
+  ix = jnp.minimum(jnp.floor(jnp.arange(out_w) * (in_w / out_w)).astype(jnp.int32), in_w - 1)
+  return jnp.take(jnp.take(x, iy, axis=1), ix, axis=2)
+
+
+def rotate(img: Array, angle_deg: Array) -> Array:
+  """``torchvision.transforms.functional.rotate`` on tensors (bilinear, zero fill).
+
+  Rotates each image counter-clockwise (as seen on screen) by ``angle_deg`` about
+  its centre without expanding the canvas. For output pixel ``(i, j)`` with
+  ``x = j + 0.5 - W/2`` and ``y = i + 0.5 - H/2`` the input is sampled at
+  ``(x cos a - y sin a + W/2 - 0.5, x sin a + y cos a + H/2 - 0.5)``, with taps
+  outside the image reading 0.
+
+  Args:
+    img: ``[B, H, W, C]``.
+    angle_deg: ``[B]`` angles in degrees.
+
+  Returns:
+    ``[B, H, W, C]``.
+  """
+  _, hh, ww, _ = img.shape
+  a = jnp.deg2rad(jnp.asarray(angle_deg, jnp.float32)).reshape(-1, 1, 1)
+  grid = pixel_grid(hh, ww)
+  x = grid[None, ..., 0] + 0.5 - ww / 2
+  y = grid[None, ..., 1] + 0.5 - hh / 2
+  c, s = jnp.cos(a), jnp.sin(a)
+  sx = x * c - y * s + ww / 2 - 0.5
+  sy = x * s + y * c + hh / 2 - 0.5
+  return bilinear_sample(img, jnp.stack([sx, sy], axis=-1), "zeros")
+
+
+def check_size(size: Sequence[int], multiple: int = 32, what: str = "image size") -> None:
+  """Raises ValueError unless both sides of ``size`` are multiples of ``multiple``."""
+  h, w = int(size[0]), int(size[1])
+  if h % multiple or w % multiple or h <= 0 or w <= 0:
+    raise ValueError(f"{what} (height, width) = ({h}, {w}) must be positive multiples of "
+                     f"{multiple}; choose e.g. ({max(multiple, h // multiple * multiple)}, "
+                     f"{max(multiple, w // multiple * multiple)}).")
