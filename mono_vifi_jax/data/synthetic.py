@@ -1,0 +1,686 @@
+"""A procedural driving world, rendered by exact ray casting in NumPy.
+
+Fresh machines have no KITTI, so this module makes KITTI-like training data from
+nothing: a camera about 1.65 m above a straight road drives forward at about
+1 m per frame with a small yaw/pitch/roll wobble, past textured building
+facades, lamp posts, parked cars and a few moving cars. Each frame comes with
+its exact z-depth, intrinsics, camera-to-world pose and a mask of the pixels
+whose 3D point is not fixed in the world.
+
+Conventions:
+
+* Camera and world axes are both x right, y down, z forward (the usual
+  depth-estimation convention). The world origin lies on the road surface
+  (plane ``y = 0``) on the road's centre line, with the road along ``+z``; the
+  camera starts at ``z = 0`` in the right lane. Lengths are metres, time is the
+  frame index ``t`` (a float is allowed, e.g. ``t = 0.5`` renders the true
+  in-between frame), velocities are metres per frame, angles radians.
+* Pixel centres sit at integer coordinates: pixel (row i, column j) sees the
+  ray through ``(u, v) = (j, i)``, as in ``mono_vifi_jax.warp``.
+* Intrinsics imitate KITTI's normalised convention (REFERENCE_NOTES §10) but
+  with square pixels: ``fx = fy = FOCAL_NORM * W`` (KITTI's horizontal field of
+  view, about 82 degrees), ``cx = W / 2``, ``cy = H / 2``. The normalised 4x4
+  ``K_norm`` is ``[[0.58, 0, 0.5, 0], [0, 0.58 W / H, 0.5, 0], [0, 0, 1, 0],
+  [0, 0, 0, 1]]``; multiplying row 0 by W and row 1 by H gives ``K``. At
+  640x192 this is fx = fy = 371.2, close to KITTI's 371.2 / 368.6.
+* ``depth`` is z-depth (the camera-frame z of the surface point), not ray
+  length. Everything at z-depth ``>= BACKDROP_DEPTH`` is replaced by the
+  backdrop (sky, distant skyline, haze), which is given depth
+  ``BACKDROP_DEPTH``. The backdrop's colour depends only on the world ray
+  direction, so photometrically it behaves like a scene at infinity (it moves
+  with the camera's rotation, not its translation), exactly as KITTI's sky.
+* ``dynamic`` marks pixels whose 3D point is not fixed in the world: moving
+  cars and the backdrop. A static-scene warp with the true depth and pose is
+  exact everywhere else, up to occlusions and resampling.
+
+Textures are procedural and tied to object surfaces (world coordinates for the
+road, object-local coordinates for boxes, so moving cars carry their texture).
+They are band-limited analytically: every pattern is box-filtered over its
+per-pixel footprint (computed from the exact ray differentials) and faded to
+its mean where it would be finer than a few pixels, which keeps one ray per
+pixel from aliasing and keeps warps consistent. Object silhouettes are not
+anti-aliased.
+
+The world is laid out in order along the road from one random stream per
+object family, so what is near frame ``t`` does not depend on
+``SceneConfig.max_frames`` (which only sets how far the world extends).
+Seeds are non-negative integers.
+"""
+
+import dataclasses
+from typing import Dict, Optional
+
+import numpy as np
+
+# z-depth (m) of the backdrop, and the far clip: depth is always in (0, 90].
+BACKDROP_DEPTH = 90.0
+# Nearest z-depth (m) a surface may have; boxes are never closer in practice.
+NEAR_DEPTH = 0.05
+# fx / W, as KITTI; fy = fx (square pixels).
+FOCAL_NORM = 0.58
+# Box-filter width, in pixels, used to band-limit every texture pattern.
+AA_PIXELS = 1.5
+# Patterns with a period under MIN_PERIOD_PIXELS pixels are replaced by their
+# mean; they fade in fully over the next FADE_PIXELS pixels of period. Finer
+# detail would alias and would not survive a bilinear warp.
+MIN_PERIOD_PIXELS = 3.0
+FADE_PIXELS = 3.0
+
+# Materials of boxes.
+BUILDING, CAR_BODY, CAR_CABIN, WHEEL, POLE = range(5)
+# Object ids of the non-box surfaces in the per-pixel id map.
+GROUND_ID, BACKDROP_ID = -1, -2
+
+# Lambert-like constant brightness per outward face normal (+x, -x, +y, -y, +z,
+# -z); constant per orientation, so brightness constancy holds between frames.
+_FACE_LIGHT = np.array([0.72, 0.88, 0.45, 1.0, 0.62, 0.95])
+
+# The 12 edges of a box, as pairs of corner indices (corner bit k = axis k).
+_BOX_EDGES = np.array([(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3),
+                       (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)])
+_CORNER_BITS = np.array([[(c >> k) & 1 for k in range(3)] for c in range(8)])
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+  """Parameters of the procedural world (lengths in metres, time in frames).
+
+  Attributes:
+    max_frames: the world is laid out for frames ``t <= max_frames``.
+    camera_height: camera height above the road.
+    speed: mean forward speed per frame; each sequence draws its own in
+      ``speed * [1 - speed_jitter, 1 + speed_jitter]``.
+    speed_jitter: relative spread of the per-sequence speed.
+    lane_x: lateral position of the camera's lane centre (right lane).
+    lateral_amp, bounce_amp: amplitudes of the lateral sway and the vertical
+      bounce of the camera.
+    yaw_amp_deg, pitch_amp_deg, roll_amp_deg: rotation wobble amplitudes.
+    road_half_width: half width of the two driving lanes.
+    parking_width: width of the parking strip on each side of the lanes.
+    sidewalk_width: width of the sidewalk between parking strip and facades.
+    parked_prob: probability that a parking slot holds a car.
+    moving_every: mean number of frames between oncoming cars passing.
+    num_ahead: number of cars driving ahead of the camera in its lane.
+  """
+  max_frames: int = 1000
+  camera_height: float = 1.65
+  speed: float = 1.0
+  speed_jitter: float = 0.15
+  lane_x: float = 1.75
+  lateral_amp: float = 0.25
+  bounce_amp: float = 0.02
+  yaw_amp_deg: float = 1.5
+  pitch_amp_deg: float = 0.5
+  roll_amp_deg: float = 0.3
+  road_half_width: float = 3.5
+  parking_width: float = 2.0
+  sidewalk_width: float = 3.0
+  parked_prob: float = 0.65
+  moving_every: float = 30.0
+  num_ahead: int = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+  """One procedural world: boxes at ``t = 0`` plus the camera's motion.
+
+  Attributes:
+    seed: the seed it was made from.
+    config: its ``SceneConfig``.
+    box_min, box_max: ``[N, 3]`` corners of axis-aligned boxes at ``t = 0``.
+    box_velocity: ``[N, 3]`` velocity (m/frame); nonzero for moving cars.
+    box_material: ``[N]`` one of BUILDING, CAR_BODY, CAR_CABIN, WHEEL, POLE.
+    box_colors: ``[N, 2, 3]`` two RGB colours in [0, 1] per box.
+    box_params: ``[N, 3]`` material parameters (buildings: window spacing,
+      floor height, brick flag).
+    box_seed: ``[N]`` uint32 texture seed per box.
+    box_moving: ``[N]`` bool, whether the box moves.
+    camera: ``[6, 2, 3]`` camera wobble: for x, y, z, yaw, pitch and roll, two
+      sinusoids' (amplitude, period in frames, phase); see ``camera_pose``.
+    speed: forward speed of this sequence (m/frame).
+    palette: ``[6, 3]`` scene colours (asphalt, parking, kerb, sidewalk, sky
+      horizon, sky zenith).
+  """
+  seed: int
+  config: SceneConfig
+  box_min: np.ndarray
+  box_max: np.ndarray
+  box_velocity: np.ndarray
+  box_material: np.ndarray
+  box_colors: np.ndarray
+  box_params: np.ndarray
+  box_seed: np.ndarray
+  box_moving: np.ndarray
+  camera: np.ndarray
+  speed: float
+  palette: np.ndarray
+
+
+def intrinsics(height: int, width: int):
+  """KITTI-style intrinsics with square pixels.
+
+  Returns:
+    ``(K, K_norm)``: ``[3, 3]`` float32 pixel intrinsics (fx = fy =
+    FOCAL_NORM * W, cx = W / 2, cy = H / 2) and the ``[4, 4]`` float32
+    normalised matrix (row 0 divided by W, row 1 by H), KITTI's layout.
+  """
+  k_norm = np.eye(4, dtype=np.float32)
+  k_norm[0, 0] = FOCAL_NORM
+  k_norm[1, 1] = FOCAL_NORM * width / height
+  k_norm[0, 2] = k_norm[1, 2] = 0.5
+  k = k_norm[:3, :3].copy()
+  k[0] *= width
+  k[1] *= height
+  return k, k_norm
+
+
+# ----------------------------------------------------------------------------
+# World generation.
+
+
+def _hsv(h, s, v):
+  """HSV in [0, 1] to an RGB triple."""
+  i = int(h * 6.0) % 6
+  f = h * 6.0 - int(h * 6.0)
+  p, q, r = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+  return [(v, r, p), (q, v, p), (p, v, r), (p, q, v), (r, p, v), (v, p, q)][i]
+
+
+class _Boxes:
+  """Accumulates boxes while the world is laid out."""
+
+  def __init__(self):
+    self.rows = []
+
+  def add(self, lo, hi, material, colors, params=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0),
+          seed=0):
+    self.rows.append((lo, hi, velocity, material, colors, params, seed))
+
+  def car(self, rng, x_center, z_rear, velocity=(0.0, 0.0, 0.0)):
+    """A car of four boxes (body, cabin, two axles) with its rear at z_rear."""
+    length, width = rng.uniform(3.8, 4.8), rng.uniform(1.65, 1.9)
+    x0, x1, z1 = x_center - width / 2, x_center + width / 2, z_rear + length
+    paint = _hsv(rng.uniform(), rng.uniform(0.3, 0.9), rng.uniform(0.35, 0.95))
+    glass = _hsv(rng.uniform(0.5, 0.7), 0.3, rng.uniform(0.12, 0.3))
+    colors = (paint, glass)
+    seed = int(rng.integers(1 << 31))
+    self.add((x0, -1.05, z_rear), (x1, -0.3, z1), CAR_BODY, colors, velocity=velocity, seed=seed)
+    self.add((x0 + 0.1, -1.5, z_rear + 0.25 * length), (x1 - 0.1, -1.05, z_rear + 0.8 * length),
+             CAR_CABIN, colors, velocity=velocity, seed=seed + 1)
+    for zc in (z_rear + 0.75, z1 - 0.75):
+      self.add((x0 + 0.05, -0.62, zc - 0.31), (x1 - 0.05, 0.0, zc + 0.31), WHEEL,
+               ((0.06, 0.06, 0.07), (0.3, 0.3, 0.3)), velocity=velocity, seed=seed + 2)
+    return length
+
+
+def _building_row(boxes, rng, side, face_lo, face_hi, height_lo, height_hi, z_lo, z_hi, gap_prob):
+  z = z_lo - rng.uniform(0.0, 10.0)
+  while z < z_hi:
+    length = rng.uniform(6.0, 25.0)
+    face = rng.uniform(face_lo, face_hi)
+    height = rng.uniform(height_lo, height_hi)
+    x0, x1 = (face, face + 12.0) if side > 0 else (-face - 12.0, -face)
+    wall = _hsv(rng.uniform(0.0, 0.15) if rng.uniform() < 0.7 else rng.uniform(),
+                rng.uniform(0.1, 0.55), rng.uniform(0.45, 0.9))
+    accent = _hsv(rng.uniform(), rng.uniform(0.2, 0.8), rng.uniform(0.2, 0.7))
+    params = (rng.uniform(1.8, 3.6), rng.uniform(2.8, 3.6), float(rng.uniform() < 0.5))
+    boxes.add((x0, -height, z), (x1, 0.0, z + length), BUILDING, (wall, accent), params,
+              seed=int(rng.integers(1 << 31)))
+    z += length + (rng.uniform(1.0, 8.0) if rng.uniform() < gap_prob else 0.0)
+
+
+def make_scene(seed: int, config: Optional[SceneConfig] = None) -> Scene:
+  """Lays out a deterministic world for ``seed`` (see module docstring)."""
+  cfg = config or SceneConfig()
+  streams = [np.random.default_rng([seed, k]) for k in range(16)]
+  cam_rng = streams[0]
+  speed = cfg.speed * cam_rng.uniform(1 - cfg.speed_jitter, 1 + cfg.speed_jitter)
+  z_lo = -30.0
+  z_hi = cfg.max_frames * speed + BACKDROP_DEPTH + 40.0
+  boxes = _Boxes()
+  curb = cfg.road_half_width + cfg.parking_width
+  front = curb + cfg.sidewalk_width
+  for k, side in enumerate((-1.0, 1.0)):
+    _building_row(boxes, streams[1 + k], side, front, front + 2.5, 5.0, 22.0, z_lo, z_hi, 0.45)
+    _building_row(boxes, streams[3 + k], side, front + 14.0, front + 22.0, 10.0, 35.0, z_lo, z_hi,
+                  0.3)
+    rng = streams[5 + k]  # Parked cars, in slots along the parking strip.
+    z = z_lo + rng.uniform(0.0, 6.0)
+    while z < z_hi:
+      if rng.uniform() < cfg.parked_prob:
+        x_center = side * (cfg.road_half_width + cfg.parking_width / 2 + rng.uniform(-0.15, 0.15))
+        z += boxes.car(rng, x_center, z) + rng.uniform(0.8, 3.0)
+      else:
+        z += rng.uniform(4.0, 8.0)
+    rng = streams[7 + k]  # Lamp posts on the sidewalk.
+    z = z_lo + rng.uniform(0.0, 30.0)
+    while z < z_hi:
+      x = side * (curb + 0.6)
+      grey = rng.uniform(0.25, 0.6)
+      boxes.add((x - 0.1, -rng.uniform(5.0, 7.0), z), (x + 0.1, 0.0, z + 0.2), POLE,
+                ((grey, grey, grey * 1.05), (0.9, 0.9, 0.8)), seed=int(rng.integers(1 << 31)))
+      z += rng.uniform(15.0, 35.0)
+  rng = streams[9]  # Cars ahead in the camera's lane, driving away (never caught up).
+  z = rng.uniform(10.0, 25.0)
+  for _ in range(cfg.num_ahead):
+    v = speed * rng.uniform(1.1, 1.35)
+    z += boxes.car(rng, cfg.lane_x, z, velocity=(0.0, 0.0, v)) + rng.uniform(8.0, 25.0)
+  rng = streams[10]  # Oncoming cars in the left lane; t_meet is when they pass.
+  v_on = speed * rng.uniform(0.6, 1.2)
+  t_meet = rng.uniform(5.0, 0.7 * cfg.moving_every)
+  while t_meet < cfg.max_frames + BACKDROP_DEPTH / (speed + v_on):
+    # The car's rear meets the camera at t_meet: z_rear(t) = z0 - v_on t.
+    boxes.car(rng, -cfg.lane_x + rng.uniform(-0.2, 0.2), t_meet * (speed + v_on),
+              velocity=(0.0, 0.0, -v_on))
+    t_meet += max(rng.exponential(cfg.moving_every), 6.0)
+  lo, hi, vel, mat, col, prm, sd = zip(*boxes.rows)
+  # Camera wobble: per degree of freedom two sinusoids (amplitude, period, phase).
+  amps = np.array([cfg.lateral_amp, cfg.bounce_amp, 0.4 * speed, np.deg2rad(cfg.yaw_amp_deg),
+                   np.deg2rad(cfg.pitch_amp_deg), np.deg2rad(cfg.roll_amp_deg)])
+  periods = np.array([[60.0, 25.0], [6.0, 2.7], [50.0, 21.0], [45.0, 13.0], [9.0, 3.7],
+                      [23.0, 7.0]])
+  camera = np.stack([
+      amps[:, None] * cam_rng.uniform(0.4, 1.0, (6, 2)) * np.array([0.75, 0.25]),
+      periods * cam_rng.uniform(0.8, 1.25, (6, 2)),
+      cam_rng.uniform(0.0, 2 * np.pi, (6, 2))], axis=-1)
+  palette = np.array([
+      [0.34, 0.34, 0.36], [0.27, 0.27, 0.29], [0.62, 0.61, 0.6],
+      _hsv(cam_rng.uniform(0.05, 0.15), cam_rng.uniform(0.05, 0.25), cam_rng.uniform(0.55, 0.75)),
+      [0.78, 0.82, 0.86], _hsv(cam_rng.uniform(0.55, 0.62), cam_rng.uniform(0.3, 0.6), 0.85)])
+  palette[:3] *= cam_rng.uniform(0.85, 1.15)
+  return Scene(seed=int(seed), config=cfg, box_min=np.array(lo, np.float64),
+               box_max=np.array(hi, np.float64), box_velocity=np.array(vel, np.float64),
+               box_material=np.array(mat, np.int32), box_colors=np.array(col, np.float64),
+               box_params=np.array(prm, np.float64), box_seed=np.array(sd, np.uint32),
+               box_moving=np.any(np.array(vel) != 0, axis=-1),
+               camera=camera, speed=float(speed), palette=palette)
+
+
+def camera_pose(scene: Scene, t: float) -> np.ndarray:
+  """Camera-to-world ``[4, 4]`` float64 pose at (possibly fractional) frame t.
+
+  ``X_world = R @ X_cam + c`` with ``R = R_yaw @ R_pitch @ R_roll``: yaw about
+  the (down) y axis, positive turns right; pitch about x, positive looks up;
+  roll about z.
+  """
+  amp, period, phase = scene.camera[..., 0], scene.camera[..., 1], scene.camera[..., 2]
+  wob = (amp * np.sin(2 * np.pi * t / period + phase)).sum(-1)
+  cfg = scene.config
+  center = np.array([cfg.lane_x + wob[0], -cfg.camera_height + wob[1], scene.speed * t + wob[2]])
+  cy, sy = np.cos(wob[3]), np.sin(wob[3])
+  cp, sp = np.cos(wob[4]), np.sin(wob[4])
+  cr, sr = np.cos(wob[5]), np.sin(wob[5])
+  r_yaw = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+  r_pitch = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+  r_roll = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])
+  pose = np.eye(4)
+  pose[:3, :3] = r_yaw @ r_pitch @ r_roll
+  pose[:3, 3] = center
+  return pose
+
+
+# ----------------------------------------------------------------------------
+# Band-limited texture primitives. Coordinates are metres on a surface (radians
+# for the backdrop) and ``fp`` is the per-pixel footprint in the same unit.
+
+
+def _hash(ix, iy, seed):
+  """Hashes integer lattice points (int64 arrays) and uint32 seeds to [0, 1)."""
+  h = ix.astype(np.uint32) * np.uint32(0x8DA6B343)
+  h ^= iy.astype(np.uint32) * np.uint32(0xD8163841)
+  h ^= seed * np.uint32(0xCB1AB31F)
+  h ^= h >> 15
+  h *= np.uint32(0x2C1B3C6D)
+  h ^= h >> 12
+  h *= np.uint32(0x297A2D39)
+  h ^= h >> 15
+  return h * (1.0 / 4294967296.0)
+
+
+def _noise(x, y, seed):
+  """Smooth value noise in [0, 1] on a unit lattice."""
+  x0, y0 = np.floor(x), np.floor(y)
+  fx, fy = x - x0, y - y0
+  fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+  ix, iy = x0.astype(np.int64), y0.astype(np.int64)
+  a, b = _hash(ix, iy, seed), _hash(ix + 1, iy, seed)
+  c, d = _hash(ix, iy + 1, seed), _hash(ix + 1, iy + 1, seed)
+  return a + (b - a) * fx + (c - a) * fy + (a - b - c + d) * fx * fy
+
+
+def _fade(freq, fp):
+  """Weight in [0, 1] of a pattern of ``freq`` cycles per unit seen with
+  footprint ``fp`` (units per pixel): 0 below MIN_PERIOD_PIXELS pixels per
+  period, 1 above MIN_PERIOD_PIXELS + FADE_PIXELS (a frequency-domain mip-map)."""
+  period_px = 1.0 / (freq * np.maximum(fp, 1e-9))
+  return np.clip((period_px - MIN_PERIOD_PIXELS) / FADE_PIXELS, 0.0, 1.0)
+
+
+def _fbm(x, y, fp, seed, freq, octaves, gain=0.6):
+  """Band-limited fractal value noise, zero-mean, within about [-0.5, 0.5].
+
+  Args: flat [n] coordinates ``x``, ``y``, footprint ``fp`` and uint32
+  ``seed``; base frequency ``freq`` (cycles per unit), doubling per octave.
+  """
+  total, norm = np.zeros_like(x), 0.0
+  for k in range(octaves):
+    f = freq * 2.0**k
+    amp = gain**k
+    norm += amp
+    w = _fade(f, fp)
+    # Fine octaves only reach near pixels: evaluate noise where it shows.
+    i = np.nonzero(w)[0]
+    if i.size:
+      n = _noise(x[i] * f + 17.3 * k, y[i] * f - 31.7 * k, seed[i] + np.uint32(7919 * k))
+      total[i] += (amp * w[i]) * (n - 0.5)
+  return total / norm
+
+
+def _ramp(z, duty):
+  """Integral over [0, z] of the indicator frac(z) < duty."""
+  fz = np.floor(z)
+  return fz * duty + np.minimum(z - fz, duty)
+
+
+def _pulse(x, period, duty, fp):
+  """Indicator of ``frac(x / period) < duty``, in [0, 1], band-limited: box-
+  filtered over AA_PIXELS footprints (exact for a square wave), then faded to
+  its mean ``duty`` where the period itself is too short to resample well."""
+  w = np.maximum(AA_PIXELS * fp / period, 1e-6)
+  a = x / period - 0.5 * w
+  box = (_ramp(a + w, duty) - _ramp(a, duty)) / w
+  return duty + _fade(1.0 / period, fp) * (box - duty)
+
+
+def _step(x, edge, fp):
+  """Box-filtered indicator of ``x > edge``."""
+  return np.clip((x - edge) / np.maximum(AA_PIXELS * fp, 1e-9) + 0.5, 0.0, 1.0)
+
+
+def _cells(s, q, size, seed, fp):
+  """A random tone per ``size`` cell, in [0, 1], faded to 0.5 when cells are
+  too small to resolve."""
+  ix, iy = np.floor(s / size).astype(np.int64), np.floor(q / size).astype(np.int64)
+  return 0.5 + _fade(1.0 / size, fp) * (_hash(ix, iy, seed) - 0.5)
+
+
+def _mix(a, b, w):
+  return a + (b - a) * w[:, None]
+
+
+# ----------------------------------------------------------------------------
+# Materials. Each takes flat per-pixel arrays of texture coordinates (s along
+# the surface, q up for vertical faces), footprints, seeds, the box's two
+# colours [n, 2, 3] and parameters [n, 3], and returns linear RGB [n, 3].
+
+
+def _building(s, q, fs, fq, seed, colors, params):
+  fp = np.maximum(fs, fq)
+  win_period, floor_h, brick = params[:, 0], params[:, 1], params[:, 2]
+  plaster = _fbm(s, q, fp, seed, 0.3, 8)
+  row = np.floor(q / 0.25)
+  s_brick = s + 0.25 * (row % 2)  # Half-brick shift on alternate courses.
+  bricks = _pulse(q, 0.25, 0.85, fq) * _pulse(s_brick, 0.5, 0.9, fs)
+  tone = _cells(s_brick, q, 0.5, seed, fp)
+  brick_shade = (0.55 + 0.45 * bricks) * (0.8 + 0.4 * tone * bricks)
+  shade = (0.8 + 0.9 * plaster) * (1 + brick * (brick_shade - 1))
+  col = colors[:, 0] * shade[:, None]
+  windows = (_pulse(s - 0.3 * win_period, win_period, 0.5, fs)
+             * _pulse(q - 0.6, floor_h, 0.55, fq) * _step(q, floor_h, fq))
+  frames = _pulse(s - 0.3 * win_period + 0.08, win_period, 0.5 + 0.16 / win_period, fs)
+  # Glass: vertically streaked reflections, one tone per window.
+  reflect = _fbm(s, 0.2 * q, fp, seed + np.uint32(5), 0.4, 6)
+  glass = np.array([0.16, 0.2, 0.27]) * (1.0 + 2.2 * reflect
+                                         + 0.4 * _cells(s, q, floor_h, seed, fp))[:, None]
+  col = _mix(col, 0.9 * col + 0.25, frames * _step(q, floor_h, fq) * (1 - windows) * 0.5)
+  col = _mix(col, glass, windows)
+  shop = 1 - _step(q, 0.9 * floor_h, fq)
+  shop_col = colors[:, 1] * (0.6 + 0.5 * _pulse(s, 1.3, 0.45, fs) + 0.6 * plaster)[:, None]
+  return _mix(col, shop_col, shop)
+
+
+def _car_body(s, q, fs, fq, seed, colors, params):
+  fp = np.maximum(fs, fq)
+  shade = (0.85 + 0.6 * _fbm(s, q, fp, seed, 0.8, 6)) * _pulse(s, 1.35, 0.95, fs)
+  shade *= 1 - 0.6 * (1 - _step(q, 0.15, fq)) - 0.3 * _pulse(q - 0.45, 10.0, 0.005, fq)
+  return colors[:, 0] * shade[:, None]
+
+
+def _car_cabin(s, q, fs, fq, seed, colors, params):
+  fp = np.maximum(fs, fq)
+  glass = colors[:, 1] * (1.0 + 2.5 * _fbm(s, 3.0 * q, fp, seed, 0.7, 6))[:, None]
+  pillar = _pulse(s, 1.15, 0.12, fs)
+  return _mix(glass, 0.8 * colors[:, 0], pillar)
+
+
+def _wheel(s, q, fs, fq, seed, colors, params):
+  fp = np.maximum(fs, fq)
+  return colors[:, 0] * (1.0 + 1.5 * _fbm(s, q, fp, seed, 2.0, 4))[:, None]
+
+
+def _pole(s, q, fs, fq, seed, colors, params):
+  fp = np.maximum(fs, fq)
+  shade = (0.85 + 0.6 * _fbm(s, q, fp, seed, 1.0, 5)) * (1 - 0.35 * _pulse(q, 1.0, 0.15, fq))
+  return colors[:, 0] * shade[:, None]
+
+
+_MATERIALS = {BUILDING: _building, CAR_BODY: _car_body, CAR_CABIN: _car_cabin, WHEEL: _wheel,
+              POLE: _pole}
+
+
+def _ground(scene, x, z, fx, fz):
+  """Road (asphalt, lane markings), parking strips, kerb and paved sidewalk."""
+  cfg, pal = scene.config, scene.palette
+  seed = np.full(x.shape, scene.seed, np.uint32)
+  ax, fp = np.abs(x), np.maximum(fx, fz)
+  grit = _fbm(x, z, fp, seed, 0.25, 9)
+  # Tyre streaks: stretched along the road, so filtered with the z footprint scaled.
+  streaks = _fbm(1.5 * x, 0.1 * z, np.maximum(1.5 * fx, 0.1 * fz), seed + np.uint32(1), 1.0, 4)
+  patches = _fbm(x, z, fp, seed + np.uint32(2), 0.08, 2)
+  asphalt = (1.0 + 1.3 * grit + 0.5 * streaks + 0.8 * patches)[:, None]
+  lanes = pal[0] * asphalt
+  parking = pal[1] * asphalt
+  centre = _pulse(x + 0.075, 1000.0, 0.15 / 1000.0, fx) * _pulse(z, 9.0, 1.0 / 3.0, fz)
+  edge = _pulse(ax - cfg.road_half_width + 0.2, 1000.0, 0.12 / 1000.0, fx)
+  slots = _pulse(z, 6.5, 0.02, fz) * _step(ax, cfg.road_half_width + 0.2, fx)
+  col = _mix(lanes, parking, _step(ax, cfg.road_half_width, fx))
+  col = _mix(col, np.array([0.88, 0.88, 0.85]) * (1 + 0.3 * grit)[:, None],
+             np.maximum(np.maximum(centre, edge), 0.8 * slots))
+  curb = cfg.road_half_width + cfg.parking_width
+  kerb = pal[2] * (1.0 + 0.8 * grit)[:, None]
+  col = _mix(col, kerb, _step(ax, curb, fx))
+  joints = _pulse(x, 0.5, 0.9, fx) * _pulse(z, 0.5, 0.9, fz)
+  tiles = pal[3] * ((0.55 + 0.45 * joints) * (0.75 + 0.5 * _cells(x, z, 0.5, seed, fp))
+                    * (1 + 0.9 * grit))[:, None]
+  return _mix(col, tiles, _step(ax, curb + 0.3, fx))
+
+
+def _backdrop(scene, rays, f):
+  """Sky, clouds and a distant skyline, a function of world ray direction only."""
+  pal = scene.palette
+  az = np.arctan2(rays[:, 0], rays[:, 2])
+  el = np.arctan2(-rays[:, 1], np.hypot(rays[:, 0], rays[:, 2]))
+  fp = np.full(az.shape, 1.0 / f)  # Radians per pixel (at the image centre).
+  seed = np.full(az.shape, scene.seed + 99, np.uint32)
+  sky = _mix(pal[4], pal[5], np.clip(el / 0.3, 0.0, 1.0))
+  clouds = _fbm(4.0 * az, 12.0 * el, 12.0 * fp, seed, 1.0, 7)
+  col = _mix(sky, np.array([0.95, 0.95, 0.97]), np.clip(4.0 * clouds + 0.2, 0.0, 1.0))
+  cell = np.floor(az * 40.0).astype(np.int64)
+  top = 0.01 + 0.06 * _hash(cell, np.zeros_like(cell), seed) ** 2
+  city = (0.45 + 0.4 * _cells(az, el, 0.004, seed + np.uint32(1), fp))
+  city_col = np.array([0.42, 0.45, 0.52]) * city[:, None]
+  return _mix(col, city_col, _step(top - el, 0.0, fp))
+
+
+# ----------------------------------------------------------------------------
+# Ray casting.
+
+
+def _screen_rects(lo, hi, rot, center, f, cx, cy, height, width):
+  """Conservative pixel rectangles of boxes, clipped to the near plane.
+
+  Returns:
+    ``(index, u0, u1, v0, v1)`` int arrays (end-exclusive) for boxes that may
+    be visible in front of the camera and closer than BACKDROP_DEPTH.
+  """
+  corners = lo[:, None] + (hi - lo)[:, None] * _CORNER_BITS[None]  # [N, 8, 3]
+  cam = (corners - center) @ rot  # R^T (X - c), row vectors.
+  z = cam[..., 2]
+  keep = np.nonzero((z.max(1) > NEAR_DEPTH) & (z.min(1) < BACKDROP_DEPTH))[0]
+  cam, z = cam[keep], z[keep]
+  # The clipped box is the hull of its corners in front of the near plane and
+  # of its edges' crossings with it.
+  a, b = cam[:, _BOX_EDGES[:, 0]], cam[:, _BOX_EDGES[:, 1]]
+  za, zb = a[..., 2] - NEAR_DEPTH, b[..., 2] - NEAR_DEPTH
+  cross = za * zb < 0
+  frac = np.where(cross, -za / np.where(cross, zb - za, 1.0), 0.0)
+  pts = np.concatenate([cam, a + frac[..., None] * (b - a)], 1)
+  valid = np.concatenate([z >= NEAR_DEPTH, cross], 1)
+  pz = np.where(valid, np.maximum(pts[..., 2], NEAR_DEPTH), 1.0)
+  pu = np.clip(f * pts[..., 0] / pz + cx, -2.0, width + 2.0)
+  pv = np.clip(f * pts[..., 1] / pz + cy, -2.0, height + 2.0)
+  big = width + height + 10.0
+  u0 = np.floor(np.where(valid, pu, big).min(1)).astype(np.int64) - 1
+  u1 = np.ceil(np.where(valid, pu, -big).max(1)).astype(np.int64) + 2
+  v0 = np.floor(np.where(valid, pv, big).min(1)).astype(np.int64) - 1
+  v1 = np.ceil(np.where(valid, pv, -big).max(1)).astype(np.int64) + 2
+  u0, u1 = np.clip(u0, 0, width), np.clip(u1, 0, width)
+  v0, v1 = np.clip(v0, 0, height), np.clip(v1, 0, height)
+  ok = (u1 > u0) & (v1 > v0)
+  return keep[ok], u0[ok], u1[ok], v0[ok], v1[ok]
+
+
+def _cast(lo, hi, rot, center, k, height, width):
+  """Casts one ray per pixel; rays are scaled to camera z = 1, so the hit
+  distance along a ray is its z-depth.
+
+  Returns:
+    ``depth`` [H, W] (m), ``ids`` [H, W] (box index, GROUND_ID or
+    BACKDROP_ID), ``axis`` [H, W] (axis of the hit face's normal) and world
+    ``rays`` [H, W, 3].
+  """
+  f, cx, cy = float(k[0, 0]), float(k[0, 2]), float(k[1, 2])
+  u = (np.arange(width) - cx) / f
+  v = (np.arange(height) - cy) / f
+  d_cam = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((1, 1))), -1)
+  rays = d_cam @ rot.T
+  # Per-axis [H, W] planes: reductions over a trailing axis of 3 are slow.
+  inv = [1.0 / np.where(np.abs(r) < 1e-12, 1e-12, r) for r in np.moveaxis(rays, -1, 0)]
+  depth = np.full((height, width), BACKDROP_DEPTH)
+  ids = np.full((height, width), BACKDROP_ID, np.int64)
+  axis = np.ones((height, width), np.int64)
+  t_ground = -center[1] * inv[1]  # Plane y = 0; the camera is at y < 0.
+  ground = (rays[..., 1] > 0) & (t_ground < BACKDROP_DEPTH)
+  depth[ground], ids[ground] = t_ground[ground], GROUND_ID
+  for i, u0, u1, v0, v1 in zip(*_screen_rects(lo, hi, rot, center, f, cx, cy, height, width)):
+    blk = (slice(v0, v1), slice(u0, u1))
+    t_lo, t_hi = [], []
+    for a in range(3):
+      ta, tb = (lo[i, a] - center[a]) * inv[a][blk], (hi[i, a] - center[a]) * inv[a][blk]
+      t_lo.append(np.minimum(ta, tb))
+      t_hi.append(np.maximum(ta, tb))
+    t_near = np.maximum(np.maximum(t_lo[0], t_lo[1]), t_lo[2])
+    t_far = np.minimum(np.minimum(t_hi[0], t_hi[1]), t_hi[2])
+    hit = (t_near <= t_far) & (t_near > NEAR_DEPTH) & (t_near < depth[blk])
+    if hit.any():
+      depth[blk][hit] = t_near[hit]
+      ids[blk][hit] = i
+      # The entry face is the slab entered last.
+      axis[blk][hit] = np.where(t_lo[0] == t_near, 0, np.where(t_lo[1] == t_near, 1, 2))[hit]
+  return depth, ids, axis, rays
+
+
+def render_frame(scene: Scene, t: float, height: int, width: int) -> Dict[str, np.ndarray]:
+  """Renders the frame at time ``t`` (frame index, may be fractional).
+
+  Args:
+    scene: from ``make_scene``.
+    t: time in frames, ``0 <= t <= scene.config.max_frames``.
+    height, width: image size in pixels (any).
+
+  Returns:
+    A dict with ``image`` [H, W, 3] uint8 RGB; ``depth`` [H, W] float32 z-depth
+    in metres, in (0, BACKDROP_DEPTH]; ``K`` [3, 3] float32 pixel intrinsics;
+    ``K_norm`` [4, 4] float32 KITTI-normalised intrinsics; ``pose`` [4, 4]
+    float32 camera-to-world; ``dynamic`` [H, W] bool (moving cars and
+    backdrop); ``backdrop`` [H, W] bool; ``object_id`` [H, W] int32, the
+    index of the box hit into this ``scene``'s ``box_*`` arrays (GROUND_ID =
+    -1, BACKDROP_ID = -2); unlike the rest it depends on ``max_frames``.
+  """
+  if not 0 <= t <= scene.config.max_frames:
+    raise ValueError(f"t={t} is outside [0, {scene.config.max_frames}] (SceneConfig.max_frames)")
+  k, k_norm = intrinsics(height, width)
+  pose = camera_pose(scene, t)
+  rot, center = pose[:3, :3], pose[:3, 3]
+  lo = scene.box_min + t * scene.box_velocity
+  hi = scene.box_max + t * scene.box_velocity
+  depth, ids, axis, rays = _cast(lo, hi, rot, center, k, height, width)
+  depth, ids, axis, rays = depth.ravel(), ids.ravel(), axis.ravel(), rays.reshape(-1, 3)
+  n = depth.size
+  f = float(k[0, 0])
+  ray_c = [np.ascontiguousarray(rays[:, a]) for a in range(3)]
+  point = [center[a] + depth * ray_c[a] for a in range(3)]
+  is_ax = [axis == a for a in range(3)]
+  d_axis = np.where(is_ax[0], ray_c[0], np.where(is_ax[1], ray_c[1], ray_c[2]))
+  d_axis = np.where(np.abs(d_axis) < 1e-9, 1e-9, d_axis)
+  # Footprint: |d(hit point)/du| + |d(hit point)/dv| from the ray differentials
+  # d(ray)/du = R[:, 0] / f, d(ray)/dv = R[:, 1] / f, restricted to the hit plane.
+  foot = [np.zeros(n) for _ in range(3)]
+  for e in (rot[:, 0] / f, rot[:, 1] / f):
+    ratio = depth * np.where(is_ax[0], e[0], np.where(is_ax[1], e[1], e[2])) / d_axis
+    for a in range(3):
+      foot[a] += np.abs(depth * e[a] - ray_c[a] * ratio)
+  rgb = np.zeros((n, 3))
+  sel = np.nonzero(ids == GROUND_ID)[0]
+  rgb[sel] = _ground(scene, point[0][sel], point[2][sel], foot[0][sel], foot[2][sel])
+  sel = np.nonzero(ids == BACKDROP_ID)[0]
+  rgb[sel] = _backdrop(scene, rays[sel], f)
+  box = np.nonzero(ids >= 0)[0]
+  bid, bax = ids[box], axis[box]
+  # Object-local coordinates from the box's bottom (max y) min-x min-z corner,
+  # so textures move with their box and "up" starts at its base.
+  local = [point[0][box] - lo[bid, 0], point[1][box] - hi[bid, 1], point[2][box] - lo[bid, 2]]
+  bfoot = [foot[a][box] for a in range(3)]
+  on_x = bax == 0
+  s = np.where(on_x, local[2], local[0])  # Along the face.
+  q = np.where(bax == 1, local[2], -local[1])  # Up on vertical faces.
+  fs = np.where(on_x, bfoot[2], bfoot[0])
+  fq = np.where(bax == 1, bfoot[2], bfoot[1])
+  material = scene.box_material[bid]
+  for mat, fn in _MATERIALS.items():
+    m = np.nonzero(material == mat)[0]
+    if m.size:
+      b = bid[m]
+      rgb[box[m]] = fn(s[m], q[m], fs[m], fq[m], scene.box_seed[b], scene.box_colors[b],
+                       scene.box_params[b])
+  # Constant light per outward face normal (the normal opposes the ray).
+  light = np.where(ids == BACKDROP_ID, 1.0, _FACE_LIGHT[2 * axis + (d_axis > 0)])
+  image = np.clip(np.rint(255.0 * rgb * light[:, None]), 0, 255).astype(np.uint8)
+  backdrop = ids == BACKDROP_ID
+  moving = np.zeros(n, bool)
+  moving[box] = scene.box_moving[bid]
+  return {
+      "image": image.reshape(height, width, 3),
+      "depth": depth.reshape(height, width).astype(np.float32),
+      "K": k,
+      "K_norm": k_norm,
+      "pose": pose.astype(np.float32),
+      "dynamic": (moving | backdrop).reshape(height, width),
+      "backdrop": backdrop.reshape(height, width),
+      "object_id": ids.reshape(height, width).astype(np.int32),
+  }
+
+
+def render_sequence(seed: int, num_frames: int, height: int, width: int,
+                    config: Optional[SceneConfig] = None, start: int = 0) -> Dict[str, np.ndarray]:
+  """Renders frames ``start .. start + num_frames - 1`` of world ``seed``.
+
+  Returns:
+    The keys of ``render_frame``, each stacked on a leading ``[T]`` axis, plus
+    ``frame_index`` [T] int32.
+  """
+  scene = make_scene(seed, config)
+  frames = [render_frame(scene, t, height, width) for t in range(start, start + num_frames)]
+  out = {key: np.stack([fr[key] for fr in frames]) for key in frames[0]}
+  out["frame_index"] = np.arange(start, start + num_frames, dtype=np.int32)
+  return out

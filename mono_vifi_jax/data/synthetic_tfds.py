@@ -1,0 +1,168 @@
+"""TFDS builder for the synthetic driving world: generated locally, no download.
+
+Each example is one frame of one sequence, rendered by
+``mono_vifi_jax.data.synthetic``; triplets are formed later by index. The
+splits hold whole sequences with disjoint seeds (train: ``seed_offset + i``,
+test: ``TEST_SEED_OFFSET + seed_offset + i``), and shuffling is disabled so
+the records of a split are ordered by (sequence, frame): record ``i`` and
+``i + 1`` are consecutive frames unless ``frame_index`` wraps to 0.
+
+Every record equals ``synthetic.render_frame(synthetic.make_scene(
+sequence_id), frame_index, height, width)``.
+
+Works without TensorFlow: records are written as array_record (the builder's
+default ``file_format``), images are PNG-encoded here with PIL (TFDS only needs
+TF to encode NumPy images itself), and reading goes through
+``tfds.data_source`` / ``as_data_source``, which decodes with NumPy and OpenCV.
+
+Usage::
+
+  builder = prepare(workdir, "tiny")          # writes <workdir>/tfds/...
+  ds = builder.as_data_source("train")        # random access, len(ds)
+  ds = tfds.data_source("mono_vifi_synthetic/tiny", split="train",
+                        data_dir=os.path.join(workdir, "tfds"))
+  example = ds[0]  # {"image": uint8 [H, W, 3], "depth": float32 [H, W], ...}
+
+Features of a record:
+  image: uint8 [H, W, 3] RGB (stored as PNG).
+  depth: float32 [H, W] z-depth in metres, in (0, synthetic.BACKDROP_DEPTH].
+  K: float32 [3, 3] pixel intrinsics (fx = fy = 0.58 W, cx = W/2, cy = H/2).
+  K_norm: float32 [4, 4] KITTI-style normalised intrinsics.
+  pose: float32 [4, 4] camera-to-world (x right, y down, z forward).
+  dynamic: bool [H, W] pixels not fixed in the world (moving cars, backdrop).
+  backdrop: bool [H, W] sky / far backdrop pixels.
+  sequence_id: int64, the sequence's seed.
+  frame_index: int32, frame number within the sequence (0-based).
+  num_frames: int32, frames in the sequence.
+"""
+
+import dataclasses
+import io
+import os
+from typing import Union
+
+from etils import epath
+import numpy as np
+from PIL import Image
+import tensorflow_datasets as tfds
+
+from mono_vifi_jax.data import synthetic
+
+# Test sequences use seeds from here on, disjoint from train seeds.
+TEST_SEED_OFFSET = 1_000_000
+# Subdirectory of the caller's workdir that holds TFDS data.
+TFDS_SUBDIR = "tfds"
+
+
+@dataclasses.dataclass(eq=False)
+class SyntheticConfig(tfds.core.BuilderConfig):
+  """Size of a generated dataset (images are ``height`` x ``width`` pixels)."""
+  height: int = 192
+  width: int = 640
+  num_train_sequences: int = 40
+  num_test_sequences: int = 8
+  frames_per_sequence: int = 100
+  seed_offset: int = 0
+
+  def seeds(self, split: str):
+    base = self.seed_offset + (TEST_SEED_OFFSET if split == "test" else 0)
+    count = self.num_test_sequences if split == "test" else self.num_train_sequences
+    return [base + i for i in range(count)]
+
+
+def _png(image: np.ndarray) -> bytes:
+  buf = io.BytesIO()
+  Image.fromarray(image).save(buf, format="png")
+  return buf.getvalue()
+
+
+class MonoVifiSynthetic(tfds.core.GeneratorBasedBuilder):
+  """Procedural KITTI-like driving sequences; one record per frame."""
+
+  VERSION = tfds.core.Version("1.0.0")
+  RELEASE_NOTES = {"1.0.0": "First version."}
+  BUILDER_CONFIGS = [
+      SyntheticConfig(name="tiny", description="48x160, 2+1 sequences of 4 frames (tests).",
+                      height=48, width=160, num_train_sequences=2, num_test_sequences=1,
+                      frames_per_sequence=4),
+      SyntheticConfig(name="small", description="96x320, 20+4 sequences of 50 frames.",
+                      height=96, width=320, num_train_sequences=20, num_test_sequences=4,
+                      frames_per_sequence=50),
+      SyntheticConfig(name="kitti", description="192x640, 40+8 sequences of 100 frames.",
+                      height=192, width=640, num_train_sequences=40, num_test_sequences=8,
+                      frames_per_sequence=100),
+  ]
+  DEFAULT_CONFIG_NAME = "tiny"
+  # TFDS 4.9.10 derives this through `importlib_resources`, a backport it only
+  # installs on Python < 3.9; naming the file directly avoids that import.
+  code_path = epath.Path(__file__)
+
+  def __init__(self, *, data_dir, file_format="array_record", **kwargs):
+    # Never fall back to ~/tensorflow_datasets behind the caller's back.
+    if data_dir is None:
+      raise ValueError("MonoVifiSynthetic needs an explicit data_dir")
+    super().__init__(data_dir=data_dir, file_format=file_format, **kwargs)
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    cfg = self.builder_config
+    hw = (cfg.height, cfg.width)
+    mask = lambda: tfds.features.Tensor(shape=hw, dtype=np.bool_, encoding="zlib")
+    return tfds.core.DatasetInfo(
+        builder=self,
+        description=__doc__,
+        features=tfds.features.FeaturesDict({
+            "image": tfds.features.Image(shape=hw + (3,), encoding_format="png"),
+            "depth": tfds.features.Tensor(shape=hw, dtype=np.float32, encoding="zlib"),
+            "K": tfds.features.Tensor(shape=(3, 3), dtype=np.float32),
+            "K_norm": tfds.features.Tensor(shape=(4, 4), dtype=np.float32),
+            "pose": tfds.features.Tensor(shape=(4, 4), dtype=np.float32),
+            "dynamic": mask(),
+            "backdrop": mask(),
+            "sequence_id": np.int64,
+            "frame_index": np.int32,
+            "num_frames": np.int32,
+        }),
+        # Keep (sequence, frame) order so that triplets can be formed by index.
+        disable_shuffling=True,
+    )
+
+  def _split_generators(self, dl_manager):
+    del dl_manager  # Nothing to download.
+    return {split: self._generate_examples(self.builder_config.seeds(split))
+            for split in ("train", "test")}
+
+  def _generate_examples(self, seeds):
+    cfg = self.builder_config
+    for seed in seeds:
+      scene = synthetic.make_scene(seed)
+      for t in range(cfg.frames_per_sequence):
+        frame = synthetic.render_frame(scene, t, cfg.height, cfg.width)
+        yield f"{seed:08d}_{t:06d}", {
+            "image": _png(frame["image"]),
+            "depth": frame["depth"],
+            "K": frame["K"],
+            "K_norm": frame["K_norm"],
+            "pose": frame["pose"],
+            "dynamic": frame["dynamic"],
+            "backdrop": frame["backdrop"],
+            "sequence_id": seed,
+            "frame_index": t,
+            "num_frames": cfg.frames_per_sequence,
+        }
+
+
+def prepare(workdir: str, config: Union[str, SyntheticConfig] = "tiny") -> MonoVifiSynthetic:
+  """Generates (once) the dataset under ``<workdir>/tfds`` and returns its builder.
+
+  Args:
+    workdir: the caller's working directory; nothing is written elsewhere.
+    config: a BUILDER_CONFIGS name (``"tiny"``, ``"small"``, ``"kitti"``) or a
+      custom ``SyntheticConfig`` (give it a unique ``name``).
+  """
+  data_dir = os.path.join(workdir, TFDS_SUBDIR)
+  builder = MonoVifiSynthetic(data_dir=data_dir, config=config)
+  builder.download_and_prepare(
+      download_dir=os.path.join(data_dir, "downloads"),
+      # No network: never look for a prepared copy on GCS.
+      download_config=tfds.download.DownloadConfig(try_download_gcs=False))
+  return builder
