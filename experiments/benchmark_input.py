@@ -1,0 +1,86 @@
+"""Throughput of the host input pipeline: samples/s at 640×192 from KITTI-sized PNGs.
+
+Writes a small KITTI-raw-like tree of textured 1242×375 PNG frames into a
+temporary folder, builds its frame store, then times ``TrainPipeline`` batches
+(decode, flip, LANCZOS resizes, colour jitter, affine views, masks, Rc) for
+several worker counts. Nothing outside the temporary folder is touched.
+
+Run::
+
+  python experiments/benchmark_input.py --steps 8 --batch 8
+"""
+
+import argparse
+import os
+import pathlib
+import tempfile
+import time
+
+import numpy as np
+from PIL import Image
+
+from mono_vifi_jax.data import kitti, pipeline
+
+DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
+
+
+def _texture(rng, h, w, i):
+  """A smooth textured frame (compresses like a photo, unlike white noise)."""
+  small = rng.random((h // 8 + 2, w // 8 + 2, 3)).astype(np.float32)
+  img = np.asarray(Image.fromarray((small * 255).astype(np.uint8)).resize((w + 24, h), Image.BICUBIC))
+  img = np.roll(img, 3 * i, axis=1)[:, :w].astype(np.float32)
+  img += rng.normal(0, 6, img.shape)  # sensor noise
+  return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def write_raw(root: pathlib.Path, frames: int, height: int, width: int) -> pathlib.Path:
+  rng = np.random.default_rng(0)
+  d = root / DRIVE / "image_02" / "data"
+  d.mkdir(parents=True)
+  for i in range(frames):
+    Image.fromarray(_texture(rng, height, width, i)).save(d / f"{i:010d}.png")
+  split = root.parent / "train_files.txt"
+  split.write_text("".join(f"{DRIVE} {i} l\n" for i in range(1, frames - 1)))
+  return split
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--frames", type=int, default=34, help="native frames to write")
+  parser.add_argument("--native", type=str, default="375x1242", help="native HxW")
+  parser.add_argument("--height", type=int, default=192)
+  parser.add_argument("--width", type=int, default=640)
+  parser.add_argument("--batch", type=int, default=8)
+  parser.add_argument("--steps", type=int, default=8, help="timed batches per setting")
+  parser.add_argument("--workers", type=str, default=f"1,{os.cpu_count()}")
+  args = parser.parse_args()
+  nh, nw = (int(v) for v in args.native.split("x"))
+
+  with tempfile.TemporaryDirectory() as tmp:
+    tmp = pathlib.Path(tmp)
+    t0 = time.perf_counter()
+    split_file = write_raw(tmp / "raw", args.frames, nh, nw)
+    t1 = time.perf_counter()
+    store = kitti.build_kitti(tmp / "raw", tmp / "store", {"train": split_file})
+    t2 = time.perf_counter()
+    print(f"wrote {args.frames} PNGs {nw}x{nh} in {t1 - t0:.1f}s, built the store in {t2 - t1:.1f}s")
+    split = pipeline.open_split(store, "train")
+    print(f"cpu cores: {os.cpu_count()}; input {args.width}x{args.height}; batch {args.batch}")
+    for use_affine in (True, False):
+      for workers in (int(w) for w in args.workers.split(",")):
+        with pipeline.TrainPipeline(split, height=args.height, width=args.width,
+                                    global_batch_size=args.batch, seed=0, num_workers=workers,
+                                    prefetch=2, use_affine=use_affine) as p:
+          it = p.iterate()
+          next(it)  # warm-up: thread start, first decodes
+          start = time.perf_counter()
+          for _ in range(args.steps):
+            next(it)
+          dt = time.perf_counter() - start
+          it.close()
+        print(f"affine={use_affine!s:5} workers={workers:2d}: "
+              f"{args.steps * args.batch / dt:6.1f} samples/s ({dt / args.steps * 1e3:.0f} ms/batch)")
+
+
+if __name__ == "__main__":
+  main()
