@@ -1,0 +1,1 @@
+"""Run configurations: each module's ``get_config(arg)`` returns a ConfigDict."""

@@ -1,0 +1,103 @@
+"""Benchmarks the fused Mono-ViFI train step (a benchmark, not a test).
+
+  python experiments/benchmark.py --config configs/resnet18_kitti_mr.py \
+      --config.height=96 --config.width=320 --config.batch_size=2 --steps 5 --output bench.json
+
+Feeds a fixed random batch (no input pipeline, so this measures the device
+step alone) and prints and writes as JSON: compile time, seconds per step
+(median over ``--steps`` after the first), samples/s, and peak device memory
+(``memory_stats`` where the backend reports it, else the process's peak RSS).
+"""
+
+import json
+import os
+import resource
+import sys
+import time
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _ROOT not in sys.path:
+  sys.path.insert(0, _ROOT)
+
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", os.path.join(_ROOT, "configs", "resnet18_kitti_mr.py"), "Run configuration.",
+    lock_config=True)
+_STEPS = flags.DEFINE_integer("steps", 5, "Timed steps after the compiled first one.")
+_OUTPUT = flags.DEFINE_string("output", "", "Write the results here as JSON.")
+
+
+def random_batch(config, batch_size, seed=0):
+  """A batch with every key of the pipeline, from random smooth images."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import affine  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(seed)
+  h, w = config.height, config.width
+  coarse = rng.random((batch_size, 3, h // 8 + 1, w // 8 + 1, 3)).astype(np.float32)
+  frames = np.repeat(np.repeat(coarse, 8, axis=2), 8, axis=3)[:, :, :h, :w]
+  k3 = np.tile(np.array([[0.58 * w, 0, 0.5 * w], [0, 1.92 * h, 0.5 * h], [0, 0, 1]], np.float32),
+               (batch_size, 1, 1))
+  entries = affine.host_affine_entries(affine.sample_affine_params(rng, batch_size, h, w), k3, h, w)
+  return dict(frames=frames, frames_aug=frames, frames_affine=frames,
+              frame_affine_aug=frames[:, 1], K=k3, **entries)
+
+
+def peak_memory_bytes():
+  import jax  # pylint: disable=import-outside-toplevel
+  stats = jax.devices()[0].memory_stats() or {}
+  if "peak_bytes_in_use" in stats:
+    return int(stats["peak_bytes_in_use"]), "device peak_bytes_in_use"
+  return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024, "host peak RSS"
+
+
+def main(argv):
+  del argv
+  import jax  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import trainer  # pylint: disable=import-outside-toplevel
+
+  config = _CONFIG.value
+  nets = trainer.build_networks(config)
+  tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
+  mesh = ts.make_data_mesh()
+  state = ts.create_train_state(nets.init(jax.random.PRNGKey(0), config.height, config.width),
+                                jax.random.PRNGKey(1), tx)
+  step = ts.jit_train_step(mesh=mesh, nets=nets, tx=tx,
+                           schedule=ts.step_decay_schedule(config.lr, 1000, [15]),
+                           encoder_double_update=config.encoder_double_update,
+                           use_affine=config.use_affine, lamda=config.lamda)
+  batch = random_batch(config, config.batch_size)
+  t0 = time.time()
+  compiled = step.lower(state, batch).compile()
+  compile_s = time.time() - t0
+  state, metrics = compiled(state, batch)
+  jax.block_until_ready(metrics)
+  times = []
+  for _ in range(_STEPS.value):
+    t0 = time.time()
+    state, metrics = compiled(state, batch)
+    jax.block_until_ready(metrics)
+    times.append(time.time() - t0)
+  sec = float(np.median(times))
+  mem, mem_kind = peak_memory_bytes()
+  dev = jax.devices()[0]
+  result = {
+      "config": config.name, "height": config.height, "width": config.width,
+      "batch_size": config.batch_size, "vfi_size": config.vfi_size, "backbone": config.backbone,
+      "dtype": config.dtype, "devices": jax.device_count(),
+      "device_kind": getattr(dev, "device_kind", dev.platform),
+      "compile_s": round(compile_s, 2), "sec_per_step": round(sec, 4),
+      "samples_per_sec": round(config.batch_size / sec, 3), "step_times": [round(t, 4) for t in times],
+      "peak_memory_bytes": mem, "peak_memory_kind": mem_kind, "loss": float(metrics["loss"]),
+  }
+  print(json.dumps(result, indent=2))
+  if _OUTPUT.value:
+    with open(_OUTPUT.value, "w") as f:
+      json.dump(result, f, indent=2)
+
+
+if __name__ == "__main__":
+  app.run(main)

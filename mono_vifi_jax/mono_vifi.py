@@ -1,0 +1,282 @@
+"""The Mono-ViFI objective: every network call and loss term of one training step.
+
+``compute_losses`` is the official ``process_batch`` (REFERENCE_NOTES §8) as one
+pure function of the parameters, so ``jax.grad`` of it and everything around
+it compile into one XLA program. The batch is a flat dict (see
+``mono_vifi_jax.data.pipeline`` for how it is produced):
+
+=====================  ====================  ==========================================
+key                    shape, dtype          meaning
+=====================  ====================  ==========================================
+``frames``             [B, 3, H, W, 3] f32   frames (−1, 0, +1), not colour-augmented
+``frames_aug``         [B, 3, H, W, 3] f32   their colour-augmented copies
+``frames_affine``      [B, 3, H, W, 3] f32   the affine view r_k of each frame
+``frame_affine_aug``   [B, H, W, 3] f32      colour-augmented affine centre frame
+``K``                  [B, 3, 3] f32         intrinsics in pixels at H×W
+``Rc``                 [B, 3, 3] f32         rectification matrix of the affine view
+``ratio``              [B] f32               zoom factor of the affine view
+``angle``              [B] f32               its rotation, degrees (counter-clockwise)
+``box``                [B, 4] i32            (x0, y0, w, h) of the crop at H×W
+``valid_mask_rec``     [B, H, W, 1] f32      valid pixels of the affine view
+``valid_mask_cons``    [B, H, W, 1] f32      valid pixels of the restored depth
+=====================  ====================  ==========================================
+
+Depth convention: networks output a sigmoid *disparity* ``disp`` in (0, 1);
+``geometry.disp_to_depth`` maps it to depth in [0.1, 100] m (up to scale).
+"""
+
+import dataclasses
+from typing import Any, Dict, Mapping, Tuple
+
+import jax
+import jax.numpy as jnp
+
+from mono_vifi_jax import affine, geometry, losses
+from mono_vifi_jax.models.depth_decoder import DepthDecoder
+from mono_vifi_jax.models.fusion import FusionModule
+from mono_vifi_jax.models.ifrnet import IFRNet
+from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
+from mono_vifi_jax.models.resnet import ResNetEncoder
+
+Array = jax.Array
+Batch = Mapping[str, Array]
+
+# The trained networks, by their official checkpoint names.
+TRAINED = ("encoder", "depth", "depth_mf", "fusion_module", "pose_encoder", "pose")
+WITH_BATCH_STATS = ("encoder", "pose_encoder")
+EMBT = 0.5  # time of the interpolated frame between its two neighbours
+
+
+@dataclasses.dataclass(frozen=True)
+class Networks:
+  """The Flax modules of Mono-ViFI (stateless; variables live in the train state)."""
+  encoder: Any
+  depth: Any
+  depth_mf: Any
+  fusion_module: Any
+  pose_encoder: Any
+  pose: Any
+  vfi: Any
+
+  @classmethod
+  def resnet18(cls, vfi_size: str = "large", dtype=None, use_pi: bool = False) -> "Networks":
+    return cls(encoder=ResNetEncoder(18, dtype=dtype), depth=DepthDecoder(dtype=dtype),
+               depth_mf=DepthDecoder(dtype=dtype), fusion_module=FusionModule(use_pi=use_pi),
+               pose_encoder=PoseEncoder(18, dtype=dtype), pose=PoseDecoder(dtype=dtype),
+               vfi=IFRNet(vfi_size))
+
+  def init(self, rng: Array, height: int, width: int) -> Dict[str, Dict[str, Any]]:
+    """Fresh variables ``{name: {"params": ..., ["batch_stats": ...]}}`` (VFI included).
+
+    Jitted: initialising op by op is slow on the CPU.
+    """
+    return jax.jit(self._init, static_argnums=(1, 2))(rng, height, width)
+
+  def _init(self, rng: Array, height: int, width: int) -> Dict[str, Dict[str, Any]]:
+    keys = dict(zip(TRAINED + ("vfi",), jax.random.split(rng, len(TRAINED) + 1)))
+    img = jnp.zeros((1, height, width, 3), jnp.float32)
+    out = {"encoder": self.encoder.init(keys["encoder"], img, train=False)}
+    feats = self.encoder.apply(out["encoder"], img, train=False)
+    out["depth"] = self.depth.init(keys["depth"], feats)
+    out["depth_mf"] = self.depth_mf.init(keys["depth_mf"], feats)
+    flow = jnp.zeros((1, height, width, 2))
+    out["fusion_module"] = self.fusion_module.init(keys["fusion_module"], feats, feats, feats,
+                                                   flow, flow, jnp.zeros((1, height, width, 1)))
+    pair = jnp.zeros((1, height, width, 6), jnp.float32)
+    out["pose_encoder"] = self.pose_encoder.init(keys["pose_encoder"], pair, train=False)
+    out["pose"] = self.pose.init(keys["pose"], self.pose_encoder.apply(out["pose_encoder"], pair,
+                                                                       train=False))
+    embt = jnp.full((1, 1, 1, 1), EMBT)
+    out["vfi"] = self.vfi.init(keys["vfi"], img, img, embt)
+    return {k: dict(v) for k, v in out.items()}
+
+
+def intrinsics_4x4(k3: Array) -> Tuple[Array, Array]:
+  """``[B, 3, 3]`` pixel intrinsics -> (K, K⁻¹) as ``[B, 4, 4]`` (pinv, as the reference)."""
+  b = k3.shape[0]
+  k = jnp.tile(jnp.eye(4, dtype=jnp.float32), (b, 1, 1)).at[:, :3, :3].set(k3.astype(jnp.float32))
+  return k, jnp.linalg.pinv(k)
+
+
+BN_MOMENTUM = 0.1  # PyTorch's default, used by every BatchNorm here.
+
+
+def _stacked_calls(module, variables, xs, *, train: bool):
+  """Runs ``module`` on K separate batches ``xs [K, B, ...]`` as K separate calls.
+
+  ``jax.vmap`` over the call axis keeps one copy of the network in the XLA
+  program (instead of K) while every call still normalises with its *own*
+  batch statistics, exactly as K successive PyTorch calls (REFERENCE_NOTES G10).
+  The running statistics are then updated once per call, in order:
+  ``r_k = (1 − m)·r_{k−1} + m·s_k``. Each call is given zero running statistics,
+  so the update it returns is exactly the ``m·s_k`` term of that recursion.
+
+  Returns:
+    (outputs with a leading K axis, new batch_stats or None when not training).
+  """
+  params = variables["params"]
+  stats = variables.get("batch_stats")  # None for networks without BatchNorm
+  if stats is None or not train:
+    return jax.vmap(lambda x: module.apply(variables, x, train=train))(xs), stats
+  zeros = jax.tree_util.tree_map(jnp.zeros_like, stats)
+
+  def one(x):
+    out, upd = module.apply({"params": params, "batch_stats": zeros}, x, train=True,
+                            mutable=["batch_stats"])
+    return out, upd["batch_stats"]
+
+  outs, terms = jax.vmap(one)(xs)
+  new = stats
+  for k in range(xs.shape[0]):
+    new = jax.tree_util.tree_map(lambda r, t: (1.0 - BN_MOMENTUM) * r + t[k], new, terms)
+  return outs, new
+
+
+def _take(tree, idx):
+  """Selects calls ``idx`` along the leading axis of every leaf."""
+  idx = jnp.asarray(idx)
+  return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
+TARGETS = ("0", "nt", "pt")  # t, t−½, t+½
+BASE_TERMS = tuple(f"{kind}_{x}" for kind in ("sf", "mf", "affine") for x in TARGETS)
+
+
+def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
+                   vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
+                   nets: Networks, lamda: float = 0.2, use_affine: bool = True,
+                   smoothness_weight: float = 1e-3, train: bool = True):
+  """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
+
+  Repeated network calls are stacked on a leading "call" axis and vmapped (see
+  ``_stacked_calls``): the VFI's 3 calls, the pose network's 6, the encoder's 8,
+  the decoders' 6 + 3, the fusion's 3 and the 9 photometric losses each compile
+  once. The result equals the reference's sequential calls, in its call order
+  for the BatchNorm running statistics (tests assemble it call by call).
+
+  Args:
+    params: ``{name: params}`` for the names in ``TRAINED``.
+    batch_stats: ``{"encoder": ..., "pose_encoder": ...}`` running statistics.
+    vfi_variables: the frozen IFRNet's variables (no gradient flows into them).
+    batch: the flat batch described in the module docstring.
+    rng: PRNG key for the auto-mask tie-break noise (one sub-key per loss).
+    nets: the modules.
+    lamda: weight of the depth-consistency losses (0.2 in every config).
+    use_affine: include the affine branch (on in every official config).
+    smoothness_weight: weight of the edge-aware smoothness (1e-3).
+    train: BatchNorm on batch statistics (updating the running ones).
+
+  Returns:
+    ``(loss, (new_batch_stats, terms, outputs))``: the scalar loss; updated
+    running statistics; a flat dict of scalar terms; and maps for pictures
+    (``disp/0``, ``disp_mf/0``, ``vfi/nt``, ``vfi/pt``).
+  """
+  c = batch["frames"].astype(jnp.float32)
+  a = batch["frames_aug"].astype(jnp.float32)
+  c_m1, c_0, c_1 = c[:, 0], c[:, 1], c[:, 2]
+  a_m1, a_0, a_1 = a[:, 0], a[:, 1], a[:, 2]
+  k, inv_k = intrinsics_4x4(batch["K"])
+  bsz = c.shape[0]
+  embt = jnp.full((bsz, 1, 1, 1), EMBT, jnp.float32)
+  stack = lambda *xs: jnp.stack(xs)
+
+  # 1. The frozen interpolator, 3 calls: (c−1, c0) -> n_t at t−½, (c0, c1) -> p_t at
+  #    t+½, (c−1, c1) -> flows and mask of t (the reference's onlyFlow call).
+  vfi = jax.lax.stop_gradient(jax.vmap(lambda x0, x1: nets.vfi.apply(vfi_variables, x0, x1, embt))(
+      stack(c_m1, c_0, c_m1), stack(c_0, c_1, c_1)))
+  n_t, p_t = vfi["pred"][0], vfi["pred"][1]
+  by_target = [2, 0, 1]  # VFI call of each target in TARGETS order
+
+  # 2. Poses, 6 calls, the earlier frame first; backward pairs are inverted.
+  firsts = stack(a_m1, a_0, c_m1, n_t, c_m1, p_t)
+  seconds = stack(a_0, a_1, n_t, c_1, p_t, c_1)
+  pose_feats, pose_stats = _stacked_calls(
+      nets.pose_encoder, {"params": params["pose_encoder"], "batch_stats": batch_stats["pose_encoder"]},
+      jnp.concatenate([firsts, seconds], -1), train=train)
+  axisangle, translation = jax.vmap(lambda f: nets.pose.apply({"params": params["pose"]}, f))(pose_feats)
+  t_fwd = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], False)
+  t_inv = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], True)
+  t_prev = t_inv[jnp.array([0, 2, 4])]  # T_t→−1 for t = 0, nt, pt
+  t_next = t_fwd[jnp.array([1, 3, 5])]  # T_t→+1
+
+  # 3. The shared encoder, 8 calls in the reference's order.
+  enc_inputs = [a_0, n_t, p_t, a_m1, a_1]
+  if use_affine:
+    angle, box, ratio = batch["angle"], batch["box"], batch["ratio"]
+    enc_inputs += [batch["frame_affine_aug"].astype(jnp.float32),
+                   affine.affine_image(n_t, angle, box), affine.affine_image(p_t, angle, box)]
+  feats, enc_stats = _stacked_calls(
+      nets.encoder, {"params": params["encoder"], "batch_stats": batch_stats["encoder"]},
+      jnp.stack(enc_inputs), train=train)
+
+  # 4. Single-frame (and affine-view) disparities from the one depth decoder.
+  sf_calls = [0, 1, 2] + ([5, 6, 7] if use_affine else [])
+  disp_sf = jax.vmap(lambda f: nets.depth.apply({"params": params["depth"]}, f))(_take(feats, sf_calls))
+
+  # 5. Multi-frame: neighbour features aligned by the VFI flows and fused.
+  #    t: (−1, 0, +1); nt: (−1, nt, 0); pt: (0, pt, +1).
+  fused = jax.vmap(lambda fp, fc, fn, flp, fln, m: nets.fusion_module.apply(
+      {"params": params["fusion_module"]}, fp, fc, fn, flp, fln, m))(
+          _take(feats, [3, 3, 0]), _take(feats, [0, 1, 2]), _take(feats, [4, 0, 4]),
+          vfi["flow0"][jnp.array(by_target)], vfi["flow1"][jnp.array(by_target)],
+          vfi["mask"][jnp.array(by_target)])
+  disp_mf = jax.vmap(lambda f: nets.depth_mf.apply({"params": params["depth_mf"]}, f))(fused)
+  depth_sf = geometry.disp_to_depth(disp_sf)[1]
+  depth_mf = geometry.disp_to_depth(disp_mf)[1]
+
+  # 6. The photometric losses: 3 single-frame, 3 multi-frame and 3 affine-view.
+  #    Sources are always frames −1 and +1 (their affine views for the affine branch).
+  targets = [c_0, n_t, p_t] * 2
+  srcs = [(c_m1, c_1)] * 6
+  poses_prev, poses_next = [t_prev] * 2, [t_next] * 2
+  masks = [jnp.ones_like(c_0[..., :1])] * 6
+  disps = [disp_sf[:3], disp_mf]
+  depths = [depth_sf[:3], depth_mf]
+  if use_affine:
+    r = batch["frames_affine"].astype(jnp.float32)
+    targets += [r[:, 1], enc_inputs[6], enc_inputs[7]]
+    srcs += [(r[:, 0], r[:, 2])] * 3
+    rectify = jax.vmap(affine.rectify_pose, in_axes=(0, None))
+    poses_prev.append(rectify(t_prev, batch["Rc"]))
+    poses_next.append(rectify(t_next, batch["Rc"]))
+    masks += [batch["valid_mask_rec"].astype(jnp.float32)] * 3
+    disps.append(disp_sf[3:])
+    depths.append(depth_sf[3:])
+  n_base = len(targets)
+
+  def base(disp, depth, target, src_prev, src_next, pose_prev, pose_next, mask, key):
+    warped = [geometry.reproject(src_prev, depth, k, inv_k, pose_prev),
+              geometry.reproject(src_next, depth, k, inv_k, pose_next)]
+    return losses.base_loss(disp, target, warped, [src_prev, src_next], key, mask,
+                            smoothness_weight)
+
+  base_values, base_parts = jax.vmap(base)(
+      jnp.concatenate(disps), jnp.concatenate(depths), jnp.stack(targets),
+      jnp.stack([s[0] for s in srcs]), jnp.stack([s[1] for s in srcs]),
+      jnp.concatenate(poses_prev), jnp.concatenate(poses_next), jnp.stack(masks),
+      jax.random.split(rng, n_base))
+
+  # 7. Depth consistency: SVDC (single vs multi-frame) and SADC (affine view restored).
+  svdc = jax.vmap(losses.si_log_loss)(depth_sf[:3], depth_mf)
+  loss_base = jnp.sum(base_values)
+  loss_dc = jnp.sum(svdc)
+  terms: Dict[str, Array] = {}
+  for i, name in enumerate(BASE_TERMS[:n_base]):
+    terms[f"base/{name}"] = base_values[i]
+    for part, v in base_parts.items():
+      terms[f"{part}/{name}"] = v[i]
+  for i, x in enumerate(TARGETS):
+    terms[f"svdc/{x}"] = svdc[i]
+  if use_affine:
+    sadc = jax.vmap(lambda da, ds, dm: affine.sadc_loss(
+        da, ds, dm, batch["valid_mask_cons"], angle, box, ratio, losses.si_log_loss))(
+            depth_sf[3:], depth_sf[:3], depth_mf)
+    loss_dc = loss_dc + jnp.sum(sadc)
+    for i, x in enumerate(TARGETS):
+      terms[f"sadc/{x}"] = sadc[i]
+
+  loss = loss_base + lamda * loss_dc
+  terms.update({"loss": loss, "loss_base": loss_base, "loss_dc": loss_dc})
+  outputs = {"disp/0": disp_sf[0], "disp_mf/0": disp_mf[0], "vfi/nt": n_t, "vfi/pt": p_t}
+  new_stats = {"encoder": enc_stats, "pose_encoder": pose_stats}
+  return loss, (new_stats, terms, outputs)

@@ -1,0 +1,176 @@
+"""The train state, the optimiser of the official code, and the jitted train step.
+
+One step = ``compute_losses`` for the three targets, its gradient, the
+official gradient clipping and AdamW update, all in one XLA program.
+
+The official optimiser sees every depth-encoder parameter twice, because the
+shared encoder is registered both as ``encoder`` and as ``encoder_mf``
+(REFERENCE_NOTES G1). With ``encoder_double_update=True`` (the default) this is
+reproduced exactly: the encoder's squared gradient norm counts twice in the clip
+norm, its gradient is multiplied by the clip coefficient twice, and AdamW
+updates it twice per step with the same gradient (weight decay twice, moments
+updated twice, step counts 2k−1 and 2k). ``False`` gives the textbook single
+update.
+"""
+
+import functools
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from mono_vifi_jax import mono_vifi
+
+Array = jax.Array
+PyTree = Any
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything that changes during training (a pytree; checkpointed whole).
+
+  Attributes:
+    step: number of optimiser steps taken.
+    params: ``{name: params}`` of the trained networks (``mono_vifi.TRAINED``).
+    batch_stats: ``{"encoder": ..., "pose_encoder": ...}`` BatchNorm statistics.
+    opt_state: ``{"encoder": ..., "rest": ...}`` AdamW states (the encoder has
+      its own, since it may be updated twice per step).
+    vfi: the frozen interpolator's variables (never updated).
+    rng: the base PRNG key; step keys are ``fold_in(rng, step)``.
+  """
+  step: Array
+  params: Dict[str, Any]
+  batch_stats: Dict[str, Any]
+  opt_state: Dict[str, Any]
+  vfi: Dict[str, Any]
+  rng: Array
+
+
+def make_optimizer(lr: float = 1e-4, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8,
+                   weight_decay: float = 1e-2) -> optax.GradientTransformation:
+  """``torch.optim.AdamW`` with the learning rate as an injectable hyper-parameter.
+
+  optax's ``adamw`` equals PyTorch's for these settings: decoupled decay
+  ``p·(1 − lr·wd)`` on every parameter (biases and BatchNorm included) and
+  ``lr·m̂/(√v̂ + eps)``. The rate is set from the global step by the train step,
+  so a second encoder update per step does not advance the schedule.
+  """
+  return optax.inject_hyperparams(optax.adamw)(learning_rate=lr, b1=b1, b2=b2, eps=eps,
+                                               weight_decay=weight_decay)
+
+
+def step_decay_schedule(lr: float, steps_per_epoch: int, decay_epochs: Sequence[int],
+                        gamma: float = 0.1) -> Callable[[Array], Array]:
+  """``MultiStepLR`` stepped once per epoch: ``lr·gamma^(#milestones ≤ epoch)``."""
+  milestones = jnp.asarray(sorted(decay_epochs) or [10 ** 9], jnp.int32)
+
+  def schedule(step):
+    epoch = step // max(steps_per_epoch, 1)
+    return lr * gamma ** jnp.sum(epoch >= milestones).astype(jnp.float32)
+
+  return schedule
+
+
+def split_params(params: Mapping[str, Any]) -> Tuple[Any, Dict[str, Any]]:
+  """(encoder params, the other trained networks' params)."""
+  return params["encoder"], {k: v for k, v in params.items() if k != "encoder"}
+
+
+def create_train_state(variables: Mapping[str, Mapping[str, Any]], rng: Array,
+                       tx: optax.GradientTransformation) -> TrainState:
+  """A step-0 state from ``{name: variables}`` (e.g. ``Networks.init`` or converted weights)."""
+  params = {k: variables[k]["params"] for k in mono_vifi.TRAINED}
+  batch_stats = {k: variables[k]["batch_stats"] for k in mono_vifi.WITH_BATCH_STATS}
+  enc, rest = split_params(params)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, batch_stats=batch_stats,
+                    opt_state={"encoder": tx.init(enc), "rest": tx.init(rest)},
+                    vfi=dict(variables["vfi"]), rng=rng)
+
+
+def _sq_norm(tree) -> Array:
+  return sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _set_lr(opt_state, lr):
+  hp = dict(opt_state.hyperparams)
+  hp["learning_rate"] = jnp.asarray(lr, jnp.float32)
+  return opt_state._replace(hyperparams=hp)
+
+
+def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi.Networks,
+               tx: optax.GradientTransformation, schedule: Callable[[Array], Array],
+               clip_norm: float = 5.0, encoder_double_update: bool = True, lamda: float = 0.2,
+               use_affine: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
+  """One optimiser step. Pure; bind the keyword arguments and ``jax.jit`` it.
+
+  Returns:
+    ``(new_state, metrics)`` with every loss term by name, ``grad_norm`` (the
+    clip norm as the reference computes it), ``param_norm``, ``update_norm``
+    and ``learning_rate``.
+  """
+  rng = jax.random.fold_in(state.rng, state.step)
+
+  def loss_fn(params):
+    loss, (new_stats, terms, _) = mono_vifi.compute_losses(
+        params, state.batch_stats, state.vfi, batch, rng, nets=nets, lamda=lamda,
+        use_affine=use_affine, train=True)
+    return loss, (new_stats, terms)
+
+  grads, (new_stats, terms) = jax.grad(loss_fn, has_aux=True)(state.params)
+  g_enc, g_rest = split_params(grads)
+  copies = 2 if encoder_double_update else 1
+  # clip_grad_norm_ over the parameter list, in which the encoder appears `copies` times.
+  grad_norm = jnp.sqrt(copies * _sq_norm(g_enc) + _sq_norm(g_rest))
+  coef = jnp.minimum(1.0, clip_norm / (grad_norm + 1e-6))
+  g_enc = jax.tree_util.tree_map(lambda g: g * coef ** copies, g_enc)
+  g_rest = jax.tree_util.tree_map(lambda g: g * coef, g_rest)
+
+  lr = schedule(state.step)
+  p_enc, p_rest = split_params(state.params)
+  opt_rest = _set_lr(state.opt_state["rest"], lr)
+  upd_rest, opt_rest = tx.update(g_rest, opt_rest, p_rest)
+  new_rest = optax.apply_updates(p_rest, upd_rest)
+  opt_enc = _set_lr(state.opt_state["encoder"], lr)
+  new_enc = p_enc
+  for _ in range(copies):
+    upd_enc, opt_enc = tx.update(g_enc, opt_enc, new_enc)
+    new_enc = optax.apply_updates(new_enc, upd_enc)
+
+  new_params = dict(new_rest, encoder=new_enc)
+  update_norm = jnp.sqrt(_sq_norm(jax.tree_util.tree_map(jnp.subtract, new_params, state.params)))
+  metrics = dict(terms)
+  metrics.update(grad_norm=grad_norm, param_norm=jnp.sqrt(_sq_norm(new_params)),
+                 update_norm=update_norm, learning_rate=lr)
+  new_state = state.replace(step=state.step + 1, params=new_params, batch_stats=new_stats,
+                            opt_state={"encoder": opt_enc, "rest": opt_rest})
+  return new_state, metrics
+
+
+def make_data_mesh(devices=None) -> jax.sharding.Mesh:
+  """A one-axis ``"data"`` mesh over ``devices`` (default: all), in GSPMD's auto mode.
+
+  Auto axis types let XLA propagate shardings through the step (the batch is
+  sharded on its first axis, everything else replicated) without per-op
+  sharding annotations.
+  """
+  devices = jax.devices() if devices is None else list(devices)
+  return jax.make_mesh((len(devices),), ("data",), devices=devices,
+                       axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def jit_train_step(mesh: Optional[jax.sharding.Mesh] = None, **kwargs):
+  """``train_step`` bound to ``kwargs`` and jitted, data-parallel over ``mesh``.
+
+  With a mesh, the batch is sharded along its first axis over the mesh's
+  ``"data"`` axis and the state is replicated; the state is donated. BatchNorm
+  statistics are then those of the global batch (SyncBatchNorm semantics).
+  """
+  fn = functools.partial(train_step, **kwargs)
+  if mesh is None:
+    return jax.jit(fn, donate_argnums=(0,))
+  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+  sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  return jax.jit(fn, in_shardings=(replicated, sharded), out_shardings=(replicated, replicated),
+                 donate_argnums=(0,))

@@ -1,0 +1,189 @@
+"""``train_and_evaluate(config, workdir)``: the Mono-ViFI training loop.
+
+Sections: data, networks and the frozen teacher, mesh and state, resume, the
+loop (step, logs, NaN checks, checkpoints, end-of-epoch evaluation), and the
+final pictures. ``experiments/train.py`` only parses flags and calls this.
+
+The run is exactly resumable: the state (step, parameters, BatchNorm
+statistics, optimiser, RNG) is checkpointed whole, and every batch is a pure
+function of (seed, step), so restarting in the same workdir continues as if
+never interrupted.
+"""
+
+import json
+import os
+import time
+from typing import Any, Dict, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from mono_vifi_jax import checkpoint as ckpt_lib
+from mono_vifi_jax import metric_writer, mono_vifi, pretrained_io
+from mono_vifi_jax import train_step as ts
+from mono_vifi_jax.data import pipeline as data_pipeline
+
+
+# ---------------------------------------------------------------------------
+# Data
+# ---------------------------------------------------------------------------
+
+def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
+  """The ``FrameSplit`` of ``split`` for ``config.dataset`` (building the synthetic world if absent)."""
+  ds = config.dataset
+  if ds.name == "synthetic":
+    from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
+    root = ds.data_dir or os.path.join(workdir, "data")
+    builder = synthetic_tfds.prepare(root, ds.synthetic_config)
+    return data_pipeline.open_split(builder.data_dir, split)
+  if not ds.store_dir:
+    raise ValueError(f"config.dataset.store_dir is empty for dataset {ds.name!r}: build the store once "
+                     "with `python experiments/build_dataset.py` and pass its directory")
+  return data_pipeline.open_split(ds.store_dir, split)
+
+
+def _global_batch(local: Dict[str, np.ndarray], sharding) -> Dict[str, jax.Array]:
+  """Host-local numpy batch -> global arrays sharded along the batch axis."""
+  keys = ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "Rc", "ratio", "angle",
+          "box", "valid_mask_rec", "valid_mask_cons")
+  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(local[k]))
+          for k in keys if k in local}
+
+
+# ---------------------------------------------------------------------------
+# Networks and the frozen teacher
+# ---------------------------------------------------------------------------
+
+def load_vfi(config: ml_collections.ConfigDict, nets: mono_vifi.Networks, fresh: Dict[str, Any]):
+  """The teacher's variables: from ``config.vfi_weights`` (a pretrained dir), or fresh with a warning."""
+  if config.vfi_weights:
+    networks, meta = pretrained_io.load_pretrained(config.vfi_weights)
+    if "vfi" not in networks:
+      raise ValueError(f"{config.vfi_weights}: has no 'vfi' network (has {sorted(networks)})")
+    size = meta.get("vfi_size")
+    if size and size != nets.vfi.size:
+      raise ValueError(f"{config.vfi_weights}: holds an IFRNet-{size}, but config.vfi_size is "
+                       f"{nets.vfi.size!r}")
+    return networks["vfi"]
+  if not config.allow_random_vfi:
+    raise ValueError("config.vfi_weights is empty: pre-train IFRNet with experiments/train_vfi.py (or "
+                     "convert official weights) and pass the directory, or set "
+                     "--config.allow_random_vfi=True for a smoke test")
+  return fresh["vfi"]
+
+
+def initial_variables(config: ml_collections.ConfigDict, nets: mono_vifi.Networks, rng):
+  """Fresh variables, overwritten by ``config.init_weights`` (any subset of the networks)."""
+  variables = nets.init(rng, config.height, config.width)
+  if config.init_weights:
+    loaded, _ = pretrained_io.load_pretrained(config.init_weights)
+    for name, value in loaded.items():
+      if name in variables and name != "vfi":
+        ref = jax.tree_util.tree_structure(variables[name])
+        if jax.tree_util.tree_structure(value) != ref:
+          raise ValueError(f"{config.init_weights}: network {name!r} does not fit the "
+                           f"{config.backbone} model")
+        variables[name] = value
+  variables["vfi"] = load_vfi(config, nets, variables)
+  return variables
+
+
+def build_networks(config: ml_collections.ConfigDict) -> mono_vifi.Networks:
+  if config.backbone != "resnet18":
+    raise ValueError(f"backbone {config.backbone!r} is not available in the trainer yet")
+  dtype = {"float32": None, "bfloat16": jnp.bfloat16}[config.dtype]
+  return mono_vifi.Networks.resnet18(config.vfi_size, dtype=dtype, use_pi=config.use_pi)
+
+
+# ---------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
+                       evaluate_fn=None) -> Tuple[ts.TrainState, Dict[str, float]]:
+  """Trains (resuming from ``workdir`` if it holds a checkpoint) and evaluates.
+
+  Args:
+    config: see ``configs/common.py``.
+    workdir: run directory: config.json, checkpoints/, metrics.jsonl,
+      tensorboard/, pictures.
+    evaluate_fn: optional ``f(state, nets, step) -> {name: value}`` run at the end of
+      each ``config.eval_every_epochs`` epochs and at the end.
+
+  Returns:
+    (final state, last logged metrics).
+  """
+  workdir = os.path.abspath(workdir)
+  ckpt_lib.save_config(workdir, config.to_dict())
+
+  # Data.
+  split = open_dataset(config, workdir, config.dataset.train_split)
+  pipe = data_pipeline.TrainPipeline(
+      split, height=config.height, width=config.width, global_batch_size=config.batch_size,
+      seed=config.seed, process_index=jax.process_index(), process_count=jax.process_count(),
+      use_affine=config.use_affine, shared_color_jitter=config.shared_color_jitter,
+      num_workers=config.num_workers or None)
+  steps_per_epoch = pipe.steps_per_epoch
+  total_steps = config.total_steps if config.total_steps > 0 else steps_per_epoch * config.num_epochs
+
+  # Networks, state, mesh.
+  nets = build_networks(config)
+  tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
+  schedule = ts.step_decay_schedule(config.lr, steps_per_epoch, list(config.decay_epochs))
+  mesh = ts.make_data_mesh()
+  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+  batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  if config.batch_size % jax.device_count():
+    raise ValueError(f"config.batch_size={config.batch_size} is not divisible by the "
+                     f"{jax.device_count()} devices")
+  rng = jax.random.PRNGKey(config.seed)
+  init_rng, state_rng = jax.random.split(rng)
+  state = ts.create_train_state(initial_variables(config, nets, init_rng), state_rng, tx)
+  state = jax.device_put(state, replicated)
+
+  checkpointer = ckpt_lib.Checkpointer(workdir, keep=config.keep_checkpoints)
+  if checkpointer.latest_step() is not None:
+    state = checkpointer.restore(state)
+  start = int(jax.device_get(state.step))
+
+  step_fn = ts.jit_train_step(
+      mesh=mesh, nets=nets, tx=tx, schedule=schedule, clip_norm=config.clip_norm,
+      encoder_double_update=config.encoder_double_update, lamda=config.lamda,
+      use_affine=config.use_affine)
+
+  writer = metric_writer.MetricWriter(workdir, total_steps, start)
+  writer.print(f"training {total_steps} steps ({steps_per_epoch} per epoch, batch "
+               f"{config.batch_size}, {config.height}x{config.width}) on {jax.device_count()} "
+               f"{jax.devices()[0].platform} device(s); starting at step {start}")
+  last: Dict[str, float] = {}
+  metrics = None
+  t_compile = time.time()
+  try:
+    for step, local in zip(range(start, total_steps), pipe.iterate(start, total_steps - start)):
+      state, metrics = step_fn(state, _global_batch(local, batch_sharding))
+      done = step + 1
+      if done == start + 1:
+        jax.block_until_ready(metrics)
+        writer.print(f"compiled and ran the first step in {time.time() - t_compile:.1f} s")
+      end_of_epoch = done % steps_per_epoch == 0
+      save_now = done % config.checkpoint_every == 0 or end_of_epoch or done == total_steps
+      if done % config.log_every == 0 or save_now or done == start + 1:
+        last = metric_writer.to_host_scalars(metrics)
+        metric_writer.check_finite(last, done)
+        last.update(writer.progress(done, last["loss"]))
+        writer.write(done, last)
+      if save_now:
+        checkpointer.save(done, state)
+      if evaluate_fn is not None and (
+          done == total_steps
+          or (end_of_epoch and (done // steps_per_epoch) % config.eval_every_epochs == 0)):
+        results = evaluate_fn(state, nets, done)
+        writer.write(done, results, prefix="eval/")
+        writer.print(f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in results.items()))
+  finally:
+    writer.close()
+    pipe.close()
+    checkpointer.close()
+  return state, last

@@ -1,0 +1,71 @@
+"""The training loop: logs, checkpoints, and exact resume after an interruption."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from configs import synthetic_demo
+from mono_vifi_jax import checkpoint as ckpt_lib
+from mono_vifi_jax import metric_writer, trainer
+
+
+def _tiny_config(tmp_data, total_steps):
+  c = synthetic_demo.get_config()
+  c.dataset.synthetic_config = "tiny"
+  c.dataset.data_dir = str(tmp_data)
+  c.height, c.width = 32, 64
+  c.batch_size = 2
+  c.total_steps = total_steps
+  c.pretrain_vfi = False
+  c.allow_random_vfi = True
+  c.log_every = 1
+  c.checkpoint_every = 1
+  c.num_workers = 1
+  return c
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+  return tmp_path_factory.mktemp("synthetic")
+
+
+def test_train_logs_checkpoints_and_resumes_exactly(tmp_path, data_dir):
+  straight, _ = trainer.train_and_evaluate(_tiny_config(data_dir, 2), str(tmp_path / "a"))
+
+  # The same run interrupted after one step and restarted in its workdir.
+  trainer.train_and_evaluate(_tiny_config(data_dir, 1), str(tmp_path / "b"))
+  assert ckpt_lib.Checkpointer(str(tmp_path / "b")).latest_step() == 1
+  resumed, last = trainer.train_and_evaluate(_tiny_config(data_dir, 2), str(tmp_path / "b"))
+
+  assert int(resumed.step) == 2
+  flat_a = jax.tree_util.tree_leaves(jax.device_get(straight.params))
+  flat_b = jax.tree_util.tree_leaves(jax.device_get(resumed.params))
+  for x, y in zip(flat_a, flat_b):
+    np.testing.assert_array_equal(x, y)
+  for x, y in zip(jax.tree_util.tree_leaves(jax.device_get(straight.batch_stats)),
+                  jax.tree_util.tree_leaves(jax.device_get(resumed.batch_stats))):
+    np.testing.assert_array_equal(x, y)
+
+  rows = metric_writer.read_jsonl(str(tmp_path / "b" / "metrics.jsonl"))
+  assert [r["step"] for r in rows] == [1, 2]
+  for name in ("loss", "loss_base", "loss_dc", "base/sf_0", "sadc/pt", "svdc/nt", "grad_norm",
+               "learning_rate"):
+    assert np.isfinite(rows[-1][name]), name
+  assert os.listdir(tmp_path / "b" / "tensorboard")
+  with open(tmp_path / "b" / "config.json") as f:
+    assert json.load(f)["height"] == 32
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+  ckpt_lib.save_config(str(tmp_path), {"height": 32, "total_steps": 2})
+  ckpt_lib.save_config(str(tmp_path), {"height": 32, "total_steps": 5})  # may change
+  with pytest.raises(ValueError, match="height: 32 -> 64"):
+    ckpt_lib.save_config(str(tmp_path), {"height": 64, "total_steps": 5})
+
+
+def test_non_finite_metric_is_named():
+  with pytest.raises(metric_writer.NonFiniteError, match="step 7: loss_dc = nan"):
+    metric_writer.check_finite({"loss": 1.0, "loss_dc": float("nan")}, 7)
