@@ -1,0 +1,322 @@
+"""Depth from an image, a folder of frames or a video, with Mono-ViFI.
+
+For every frame, at the frame's own size (the network runs at its fixed size;
+inputs are LANCZOS-resized to it and the disparity is resized back, bilinear
+``align_corners=False``, as ``test_video.py``):
+
+* ``<name>_depth.npy``: float32 ``[H, W]`` depth, relative (the network's
+  ``disp_to_depth`` range 0.1–100) or multiplied by ``--scale``;
+* ``<name>_disp.png``: the disparity coloured with magma (min to 95th percentile);
+* with ``--model multi|both`` the same with ``_mf_`` for multi-frame depth. A
+  frame's neighbours are the previous and next frames of the sequence; the first
+  and last frame (and a single image) use the frame itself as both neighbours,
+  as ``test_video.py`` does, and the script says so;
+* with ``--ply`` (needs ``--intrinsics``: a file with a 3×3 K, or
+  ``fx,fy,cx,cy``, in pixels of the input frames) a coloured point cloud
+  ``<name>[_mf].ply``.
+
+For sequences (a folder with several frames, or a video) also ``demo.gif`` and
+``demo.mp4`` (when OpenCV can encode it) of the input next to the single- and
+multi-frame disparities.
+
+Run::
+
+  python experiments/predict.py --weights WEIGHTS_DIR --input frames/ --output out/
+  python experiments/predict.py --weights WEIGHTS_DIR --input clip.mp4 --output out/ \\
+      --ply --intrinsics 721.5,721.5,609.6,172.9 --scale 5.4
+"""
+
+import argparse
+import collections
+import os
+import pathlib
+import sys
+from typing import Any, Dict, Iterator, List, Optional, Tuple
+
+import cv2
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from mono_vifi_jax import visualize
+from mono_vifi_jax.evaluation import predictor as predictor_lib
+from mono_vifi_jax.evaluation import protocols
+from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+GIF_MAX_WIDTH = 1280
+SUFFIX = {"disp": "", "disp_mf": "_mf"}
+
+
+class InputError(ValueError):
+  """An input that cannot be read (missing, unreadable image or video, bad intrinsics)."""
+
+
+# ----------------------------------------------------------------------------
+# Inputs
+# ----------------------------------------------------------------------------
+
+def read_image(path: pathlib.Path) -> np.ndarray:
+  """RGB uint8 ``[H, W, 3]`` of an image file, or ``InputError``."""
+  try:
+    with Image.open(path) as img:
+      return np.asarray(img.convert("RGB"))
+  except Exception as e:
+    raise InputError(f"{path}: cannot read the image ({type(e).__name__}: {e}); replace or "
+                     "remove the file") from e
+
+
+def check_image(path: pathlib.Path) -> None:
+  """Cheap validity check of an image file (header and structure, no full decode)."""
+  try:
+    with Image.open(path) as img:
+      img.verify()
+  except Exception as e:
+    raise InputError(f"{path}: cannot read the image ({type(e).__name__}: {e}); replace or "
+                     "remove the file") from e
+
+
+def list_inputs(path: str) -> Tuple[str, List[pathlib.Path]]:
+  """``("image" | "folder" | "video", files)`` of an input path, checked before any work."""
+  p = pathlib.Path(path)
+  if p.is_dir():
+    files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_EXTS)
+    if not files:
+      raise InputError(f"{p}: no images ({', '.join(IMAGE_EXTS)}) in the folder")
+    kind = "folder"
+  elif not p.is_file():
+    raise InputError(f"{p}: no such file or folder")
+  elif p.suffix.lower() in IMAGE_EXTS:
+    kind, files = "image", [p]
+  else:
+    cap = cv2.VideoCapture(os.fspath(p))
+    opened = cap.isOpened()
+    cap.release()
+    if not opened:
+      raise InputError(f"{p}: cannot open the video (not a video, or no decoder for it)")
+    return "video", [p]
+  for f in files:
+    check_image(f)
+  return kind, files
+
+
+def video_frames(path: pathlib.Path) -> Iterator[Tuple[str, np.ndarray]]:
+  """Frames of a video as ``(name, RGB uint8)``; ``InputError`` if it has none."""
+  cap = cv2.VideoCapture(os.fspath(path))
+  if not cap.isOpened():
+    raise InputError(f"{path}: cannot open the video (not a video, or no decoder for it)")
+  i = 0
+  try:
+    while True:
+      ok, bgr = cap.read()
+      if not ok:
+        break
+      yield f"frame_{i:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+      i += 1
+  finally:
+    cap.release()
+  if i == 0:
+    raise InputError(f"{path}: the video has no readable frames")
+
+
+def video_fps(path: pathlib.Path, default: float = 10.0) -> float:
+  cap = cv2.VideoCapture(os.fspath(path))
+  fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+  cap.release()
+  return float(fps) if fps and np.isfinite(fps) and fps > 0 else default
+
+
+def read_intrinsics(value: str) -> np.ndarray:
+  """``fx,fy,cx,cy`` or a file of 9 numbers (3×3 K, pixels) → float64 ``[3, 3]``."""
+  parts = value.replace(",", " ").split()
+  numbers: Optional[List[float]] = None
+  if len(parts) == 4 and not os.path.exists(value):
+    try:
+      numbers = [float(v) for v in parts]
+    except ValueError:
+      numbers = None
+  if numbers is not None:
+    fx, fy, cx, cy = numbers
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
+  else:
+    if not os.path.isfile(value):
+      raise InputError(f"--intrinsics {value!r}: neither fx,fy,cx,cy nor an existing file")
+    with open(value) as f:
+      text = f.read().replace(",", " ")
+    try:
+      vals = [float(v) for v in text.split()]
+    except ValueError as e:
+      raise InputError(f"{value}: cannot parse the intrinsics ({e})") from e
+    if len(vals) != 9:
+      raise InputError(f"{value}: {len(vals)} numbers; a 3x3 K needs 9")
+    K = np.asarray(vals, np.float64).reshape(3, 3)
+  if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
+    raise InputError(f"--intrinsics {value!r}: not a pinhole K (need fx, fy > 0, last row 0 0 1)")
+  return K
+
+
+def with_neighbours(frames: Iterator[Tuple[str, np.ndarray]]):
+  """``(index, name, frame, prev, next, is_end)``; ends use the frame itself as both neighbours.
+
+  Streams with one frame of look-ahead, so videos are never held in memory.
+  """
+  window = collections.deque(maxlen=3)
+  index = 0
+  for item in frames:
+    window.append(item)
+    if len(window) == 1:
+      continue
+    if index == 0:  # the first frame: its successor is now known to exist
+      name, frame = window[0]
+      yield 0, name, frame, frame, frame, True
+      index = 1
+    if len(window) == 3:
+      (_, prev), (name, frame), (_, nxt) = window
+      yield index, name, frame, prev, nxt, False
+      index += 1
+  if window:
+    name, frame = window[-1]
+    yield index, name, frame, frame, frame, True
+
+
+# ----------------------------------------------------------------------------
+# Prediction
+# ----------------------------------------------------------------------------
+
+def parse_args(argv=None) -> argparse.Namespace:
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--weights", required=True, help="pretrained_io directory (converted or trained)")
+  p.add_argument("--vfi_weights", help="separate pretrained_io directory holding 'vfi'")
+  p.add_argument("--input", required=True, help="an image, a folder of images or a video file")
+  p.add_argument("--output", required=True, help="output directory")
+  p.add_argument("--model", default="both", choices=("single", "multi", "both"))
+  p.add_argument("--vfi_size", choices=("small", "large"))
+  p.add_argument("--height", type=int, help="network height (default: metadata)")
+  p.add_argument("--width", type=int, help="network width (default: metadata)")
+  p.add_argument("--batch_size", type=int, default=4)
+  p.add_argument("--post_process", action="store_true", help="flip post-processing blend")
+  p.add_argument("--scale", type=float, default=1.0, help="multiplies the saved depth")
+  p.add_argument("--ply", action="store_true", help="also write .ply point clouds")
+  p.add_argument("--intrinsics", help="3x3 K file or fx,fy,cx,cy (pixels of the input)")
+  p.add_argument("--max_depth_ply", type=float, help="drop points farther than this")
+  p.add_argument("--max_frames", type=int, help="stop after N frames")
+  p.add_argument("--fps", type=float,
+                 help="frame rate of demo.mp4/gif (default: the video's, or 10)")
+  p.add_argument("--no_video", action="store_true", help="skip demo.gif / demo.mp4")
+  return p.parse_args(argv)
+
+
+def _save_frame(out_dir: str, name: str, key: str, disp: np.ndarray, image: np.ndarray,
+                scale: float, K: Optional[np.ndarray], max_depth: Optional[float]) -> np.ndarray:
+  """Writes one output of one frame at its input size; returns the coloured disparity."""
+  h, w = image.shape[:2]
+  scaled, depth = protocols.disp_to_depth(predictor_lib.to_size(disp, (h, w)))
+  suffix = SUFFIX[key]
+  np.save(os.path.join(out_dir, f"{name}{suffix}_depth.npy"), (depth * np.float32(scale)))
+  colour = visualize.colorize_disparity(scaled)
+  visualize.save_png(os.path.join(out_dir, f"{name}{suffix}_disp.png"), colour)
+  if K is not None:
+    visualize.write_ply(os.path.join(out_dir, f"{name}{suffix}.ply"), depth * scale, K,
+                        colors=image, max_depth=max_depth)
+  return colour
+
+
+def main(argv=None) -> Dict[str, Any]:
+  """Runs the prediction; returns ``{"frames": n, "ends": [...], "files": [...]}``."""
+  args = parse_args(argv)
+  kind, files = list_inputs(args.input)
+  K = None
+  if args.ply:
+    if not args.intrinsics:
+      raise InputError("--ply needs --intrinsics (a 3x3 K file or fx,fy,cx,cy)")
+    K = read_intrinsics(args.intrinsics)
+  predictor = Predictor(args.weights, model=args.model, height=args.height, width=args.width,
+                        vfi_size=args.vfi_size, vfi_weights=args.vfi_weights,
+                        batch_size=args.batch_size, post_process=args.post_process)
+  os.makedirs(args.output, exist_ok=True)
+  print(f"-> {kind} {args.input}: network {predictor.height}x{predictor.width}, "
+        f"model {args.model}")
+
+  if kind == "video":
+    frames = video_frames(files[0])
+    fps = args.fps or video_fps(files[0])
+  else:
+    frames = ((f.stem, read_image(f)) for f in files)
+    fps = args.fps or 10.0
+  if args.max_frames is not None:
+    frames = (fr for _, fr in zip(range(args.max_frames), frames))
+  # Resize once per frame; each frame serves up to three samples.
+  resized = ((name, (img, predictor.prepare(img))) for name, img in frames)
+
+  multi = args.model in ("multi", "both")
+  sequence = kind != "image"
+  gif: List[np.ndarray] = []
+  mp4 = None
+  if sequence and not args.no_video:
+    mp4 = visualize.Mp4Writer(os.path.join(args.output, "demo.mp4"), fps)
+  ends: List[str] = []
+  count = 0
+
+  def flush(batch):
+    nonlocal count
+    trip = np.stack([np.stack([p[1], c[1], n[1]]) for _, _, c, p, n, _ in batch])
+    out = predictor.predict(trip)
+    for j, (_, name, (image, _), _, _, _) in enumerate(batch):
+      colours = [_save_frame(args.output, name, key, out[key][j], image, args.scale, K,
+                             args.max_depth_ply) for key in predictor.outputs]
+      if sequence and not args.no_video:
+        axis = 0 if image.shape[1] >= 2 * image.shape[0] else 1
+        panel = visualize.panels([image] + colours, axis=axis)
+        mp4.write(panel)
+        scale = min(1.0, GIF_MAX_WIDTH / panel.shape[1])
+        if scale < 1.0:
+          panel = np.asarray(Image.fromarray(panel).resize(
+              (GIF_MAX_WIDTH, max(1, int(round(panel.shape[0] * scale)))), Image.BILINEAR))
+        gif.append(panel)
+    count += len(batch)
+
+  try:
+    batch = []
+    for item in tqdm(with_neighbours(resized), desc="frames", unit="frame", file=sys.stderr):
+      index, name, _, _, _, is_end = item
+      if is_end and multi:
+        ends.append(name)
+        what = "the only frame" if not sequence else ("the first frame" if index == 0
+                                                      else "the last frame")
+        tqdm.write(f" {name}: {what} of the sequence; multi-frame depth uses the frame itself "
+                   "as both neighbours")
+      batch.append(item)
+      if len(batch) == predictor.batch_size:
+        flush(batch)
+        batch = []
+    if batch:
+      flush(batch)
+  finally:
+    if mp4 is not None:
+      mp4.close()
+  written = []
+  if gif:
+    written.append(visualize.save_gif(os.path.join(args.output, "demo.gif"), gif,
+                                      duration_ms=int(round(1000 / fps))))
+    if mp4.ok and mp4.frames:
+      written.append(mp4.path)
+    else:
+      print(" OpenCV could not encode demo.mp4; wrote demo.gif only")
+  print(f"-> {count} frames written to {args.output}")
+  return {"frames": count, "ends": ends, "files": written}
+
+
+def cli(argv=None) -> int:
+  """``main`` with bad inputs reported as one line instead of a traceback."""
+  try:
+    main(argv)
+  except (InputError, CheckpointError, FileNotFoundError, ValueError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(cli())
