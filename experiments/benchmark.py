@@ -29,21 +29,6 @@ _STEPS = flags.DEFINE_integer("steps", 5, "Timed steps after the compiled first 
 _OUTPUT = flags.DEFINE_string("output", "", "Write the results here as JSON.")
 
 
-def random_batch(config, batch_size, seed=0):
-  """A batch with every key of the pipeline, from random smooth images."""
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from mono_vifi_jax import affine  # pylint: disable=import-outside-toplevel
-  rng = np.random.default_rng(seed)
-  h, w = config.height, config.width
-  coarse = rng.random((batch_size, 3, h // 8 + 1, w // 8 + 1, 3)).astype(np.float32)
-  frames = np.repeat(np.repeat(coarse, 8, axis=2), 8, axis=3)[:, :, :h, :w]
-  k3 = np.tile(np.array([[0.58 * w, 0, 0.5 * w], [0, 1.92 * h, 0.5 * h], [0, 0, 1]], np.float32),
-               (batch_size, 1, 1))
-  entries = affine.host_affine_entries(affine.sample_affine_params(rng, batch_size, h, w), k3, h, w)
-  return dict(frames=frames, frames_aug=frames, frames_affine=frames,
-              frame_affine_aug=frames[:, 1], K=k3, **entries)
-
-
 def peak_memory_bytes():
   import jax  # pylint: disable=import-outside-toplevel
   stats = jax.devices()[0].memory_stats() or {}
@@ -58,6 +43,7 @@ def main(argv):
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax import trainer  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import fake  # pylint: disable=import-outside-toplevel
 
   config = _CONFIG.value
   nets = trainer.build_networks(config)
@@ -69,7 +55,7 @@ def main(argv):
                            schedule=ts.step_decay_schedule(config.lr, 1000, [15]),
                            encoder_double_update=config.encoder_double_update,
                            use_affine=config.use_affine, lamda=config.lamda)
-  batch = random_batch(config, config.batch_size)
+  batch = fake.random_batch(config.height, config.width, config.batch_size)
   t0 = time.time()
   compiled = step.lower(state, batch).compile()
   compile_s = time.time() - t0

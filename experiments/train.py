@@ -1,0 +1,44 @@
+"""Trains Mono-ViFI. With no arguments: the built-in synthetic demo (no download).
+
+  python experiments/train.py                                    # the demo, in runs/demo
+  python experiments/train.py --config configs/resnet18_kitti_mr.py \
+      --config.dataset.store_dir=... --config.vfi_weights=... --workdir runs/r18_mr
+
+Any config field can be overridden with ``--config.<field>=<value>``. Running
+again with the same ``--workdir`` resumes exactly where the run stopped.
+Several hosts: start the same command on each with ``--coordinator``,
+``--num_processes`` and ``--process_id`` (``jax.distributed``).
+"""
+
+import os
+import sys
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _ROOT not in sys.path:  # so that `configs` imports when run as a script
+  sys.path.insert(0, _ROOT)
+
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", os.path.join(_ROOT, "configs", "synthetic_demo.py"), "Run configuration.",
+    lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", os.path.join("runs", "demo"), "Run directory.")
+_COORDINATOR = flags.DEFINE_string("coordinator", "", "host:port of process 0 (multi-host).")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", 1, "Number of processes (multi-host).")
+_PROCESS_ID = flags.DEFINE_integer("process_id", 0, "This process's index (multi-host).")
+
+
+def main(argv):
+  del argv
+  from absl import logging  # pylint: disable=import-outside-toplevel
+  logging.set_verbosity(logging.WARNING)  # TFDS and JAX log every file at INFO
+  import jax  # pylint: disable=import-outside-toplevel
+  if _COORDINATOR.value:
+    jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+  from mono_vifi_jax import run  # pylint: disable=import-outside-toplevel
+  run.main(_CONFIG.value, _WORKDIR.value)
+
+
+if __name__ == "__main__":
+  app.run(main)
