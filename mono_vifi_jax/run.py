@@ -39,13 +39,19 @@ def ensure_teacher(config: ml_collections.ConfigDict, workdir: str) -> ml_collec
   vfi_config = vfi_configs.get_config("synthetic")
   with vfi_config.unlocked():
     vfi_config.vfi_size = config.vfi_size
+    # Train the teacher at the depth network's input size, with crops that keep
+    # IFRNet's half-width internal size a multiple of 16.
+    vfi_config.height, vfi_config.width = config.height, config.width
+    vfi_config.crop_height, vfi_config.crop_width = config.height - 16, config.width - 32
+    vfi_config.seed = config.seed
     if config.dataset.name == "synthetic":
-      vfi_config.dataset.synthetic_config = config.dataset.synthetic_config
-      vfi_config.dataset.data_dir = config.dataset.data_dir or os.path.join(workdir, "data")
+      vfi_config.dataset = "synthetic"
+      vfi_config.synthetic_config = config.dataset.synthetic_config
+      vfi_config.data_dir = config.dataset.data_dir or os.path.join(workdir, "data")
     else:
-      vfi_config.dataset.name = config.dataset.name
-      vfi_config.dataset.store_dir = config.dataset.store_dir
-  weights = vfi_training.train_vfi(vfi_config, vfi_workdir)
+      vfi_config.dataset = config.dataset.name
+      vfi_config.data_dir = config.dataset.store_dir
+  weights = vfi_training.train_vfi(vfi_config, vfi_workdir)["weights_dir"]
   config = ml_collections.ConfigDict(config.to_dict())
   config.vfi_weights = weights
   return config
