@@ -19,6 +19,7 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from mono_vifi_jax import mono_vifi
@@ -158,6 +159,29 @@ def make_data_mesh(devices=None) -> jax.sharding.Mesh:
   devices = jax.devices() if devices is None else list(devices)
   return jax.make_mesh((len(devices),), ("data",), devices=devices,
                        axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def replicate(tree: PyTree, mesh: jax.sharding.Mesh) -> PyTree:
+  """Places a host pytree (identical on every process) fully replicated on ``mesh``.
+
+  Unlike ``jax.device_put``, this needs no cross-process check, so processes
+  that reach it at different times (one still compiling) do not time out.
+  """
+  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+  return jax.tree_util.tree_map(
+      lambda x: jax.make_array_from_process_local_data(replicated, np.asarray(x)), tree)
+
+
+def host_barrier(name: str, timeout_s: float = 3600.0) -> None:
+  """Waits until every process reaches ``name`` (a no-op with one process).
+
+  Used after compiling the step: the first collective of a CPU (gloo) job
+  times out after 30 s if one process is still compiling.
+  """
+  if jax.process_count() == 1:
+    return
+  from jax._src import distributed  # pylint: disable=import-outside-toplevel
+  distributed.global_state.client.wait_at_barrier(name, int(timeout_s * 1000))
 
 
 def jit_train_step(mesh: Optional[jax.sharding.Mesh] = None, **kwargs):

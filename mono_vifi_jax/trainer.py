@@ -133,7 +133,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
   schedule = ts.step_decay_schedule(config.lr, steps_per_epoch, list(config.decay_epochs))
   mesh = ts.make_data_mesh()
-  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
   if config.batch_size % jax.device_count():
     raise ValueError(f"config.batch_size={config.batch_size} is not divisible by the "
@@ -141,7 +140,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   rng = jax.random.PRNGKey(config.seed)
   init_rng, state_rng = jax.random.split(rng)
   state = ts.create_train_state(initial_variables(config, nets, init_rng), state_rng, tx)
-  state = jax.device_put(state, replicated)
+  state = ts.replicate(jax.device_get(state), mesh)
 
   checkpointer = ckpt_lib.Checkpointer(workdir, keep=config.keep_checkpoints)
   if checkpointer.latest_step() is not None:
@@ -159,14 +158,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
                f"{jax.devices()[0].platform} device(s); starting at step {start}")
   last: Dict[str, float] = {}
   metrics = None
-  t_compile = time.time()
+  compiled = None
   try:
     for step, local in zip(range(start, total_steps), pipe.iterate(start, total_steps - start)):
-      state, metrics = step_fn(state, _global_batch(local, batch_sharding))
+      batch = _global_batch(local, batch_sharding)
+      if compiled is None:
+        t_compile = time.time()
+        compiled = step_fn.lower(state, batch).compile()
+        writer.print(f"compiled the train step in {time.time() - t_compile:.1f} s")
+        ts.host_barrier("train_step_compiled")
+      state, metrics = compiled(state, batch)
       done = step + 1
-      if done == start + 1:
-        jax.block_until_ready(metrics)
-        writer.print(f"compiled and ran the first step in {time.time() - t_compile:.1f} s")
       end_of_epoch = done % steps_per_epoch == 0
       save_now = done % config.checkpoint_every == 0 or end_of_epoch or done == total_steps
       if done % config.log_every == 0 or save_now or done == start + 1:
