@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mono_vifi_jax import pretrained_io, weights
+from mono_vifi_jax.models import backbones as model_backbones
 from mono_vifi_jax.models import ifrnet, pretrained
 from mono_vifi_jax.models.depth_decoder import RESNET_NUM_CH_DEC, DepthDecoder
 from mono_vifi_jax.models.fusion import FusionModule
@@ -159,9 +160,30 @@ POSE_TEMPLATES = {"pose_encoder": (pose_encoder_template, pretrained.RESNET_IGNO
                   "pose": (pose_decoder_template, weights.DEFAULT_IGNORE)}
 
 
+def _from_model_registry(name: str) -> Backbone:
+  """A converter entry for a backbone of ``models.backbones`` (Lite-Mono, D-HRNet)."""
+  b = model_backbones.get_backbone(name)
+
+  def fusion_template(height: int, width: int) -> Mapping[str, Any]:
+    del height, width  # 1×1 convs only: the shapes do not depend on the size
+    h, w = b.template_size()
+    feats = model_backbones._abstract_features(b.num_ch_enc, b.first_level_scale, h, w)  # pylint: disable=protected-access
+    flow = jax.ShapeDtypeStruct((1, h, w, 2), jnp.float32)
+    mask = jax.ShapeDtypeStruct((1, h, w, 1), jnp.float32)
+    return _abstract_init(b.fusion(), feats, feats, feats, flow, flow, mask)
+
+  return Backbone(encoder=lambda h, w: b.encoder_template(),
+                  decoder=lambda h, w: b.decoder_template(), fusion=fusion_template,
+                  encoder_ignore=b.encoder_ignore)
+
+
 def register_backbone(name: str, backbone: Backbone) -> None:
   """Adds a depth backbone (e.g. ``litemono``, ``dhrnet``) to ``BACKBONES``."""
   BACKBONES[name.lower()] = backbone
+
+
+for _name in ("litemono", "dhrnet"):
+  BACKBONES[_name] = _from_model_registry(_name)
 
 
 def get_backbone(name: str) -> Backbone:
