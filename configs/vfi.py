@@ -7,7 +7,8 @@ Variants (``get_config(arg)``):
 * ``L_CS``, ``S_CS``: on the preprocessed Cityscapes triplets (t−2, t, t+2),
   frames 512×192, crops 176×480.
 * ``synthetic``: IFRNet small from scratch on the built-in synthetic world
-  (96×320 frames, 64×192 crops, 300 steps); needs no download.
+  (rendered at 96×320, resized to 64×192, 48×128 crops, batch 4, 600 steps at
+  1e-3 → 1e-4); needs no download.
 
 All official variants: batch 16, 150 epochs, AdamW 1e-4 (β 0.9/0.999, eps 1e-8,
 wd 1e-2), cosine to 1e-5 stepped every iteration, grad-norm clip 5, initialised
@@ -52,7 +53,7 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c.crop_height = 160           # random training crop
   c.crop_width = 576
   c.cache_frames = False        # keep resized frames in memory (small stores)
-  c.num_workers = 4             # host decoding threads
+  c.num_workers = 0             # host decoding threads (0 = one per CPU core)
 
   # Model.
   c.vfi_size = "large"
@@ -77,20 +78,23 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c.seed = 1234
 
   if arg == "synthetic":
+    # Small enough to pre-train from scratch on a laptop CPU in minutes. The store
+    # is rendered at 96×320 and resized to 64×192; 48×128 crops give the IFRNet
+    # internal size 48×64 (multiples of 16). 1e-3 is about the largest stable rate
+    # from scratch (2e-3 diverged: flows blow up and get stuck at the border).
     c.dataset = "synthetic"
     c.eval_split = "test"
-    c.height, c.width = 96, 320
-    # (64, 192) → IFRNet internal (64, 96): both multiples of 16.
-    c.crop_height, c.crop_width = 64, 192
+    c.height, c.width = 64, 192
+    c.crop_height, c.crop_width = 48, 128
     c.cache_frames = True
     c.num_workers = 2
     c.vfi_size = "small"
-    c.batch_size = 8
-    c.total_steps = 300
+    c.batch_size = 4
+    c.total_steps = 600
     c.lr = 1e-3
     c.eta_min = 1e-4
     c.log_every = 25
-    c.checkpoint_every = 100
+    c.checkpoint_every = 200
     c.eval_batch_size = 16
     return c
 

@@ -1,0 +1,283 @@
+"""IFRNet pre-training: optimiser and clip vs PyTorch, augmentation, the loop, exact resume."""
+
+import importlib.util
+import json
+import os
+import pathlib
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from torch_ref import torch
+
+from mono_vifi_jax import metric_writer, pretrained_io, vfi_training as vt
+from mono_vifi_jax.data import pipeline, synthetic_tfds
+from mono_vifi_jax.models import ifrnet
+
+CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "vfi.py"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def fast_compiles():
+  """IFRNet's train step compiles in half the time without XLA's optimisation passes."""
+  before = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)
+  yield
+  jax.config.update("jax_disable_most_optimizations", before)
+
+
+def load_config(arg):
+  spec = importlib.util.spec_from_file_location("vfi_config", CONFIG_FILE)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config(arg)
+
+
+# ----------------------------------------------------------------------------- optimiser
+
+
+def test_cosine_schedule_matches_torch():
+  total = 10
+  p = torch.nn.Parameter(torch.zeros(1))
+  opt = torch.optim.AdamW([p], lr=1e-4)
+  sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=1e-5)
+  schedule = vt.cosine_schedule(1e-4, 1e-5, total)
+  for k in range(total + 1):
+    want = opt.param_groups[0]["lr"]  # the rate of update k
+    assert float(schedule(k)) == pytest.approx(want, rel=1e-6, abs=1e-12)
+    opt.step()
+    sched.step()
+  assert float(schedule(0)) == pytest.approx(1e-4)
+  assert float(schedule(total)) == pytest.approx(1e-5)
+
+
+def test_clip_matches_torch(rng):
+  for scale in (10.0, 0.01):  # clipped, and left alone (coef clamped at 1)
+    grads = {"a": rng.normal(size=(3, 4)).astype(np.float32) * scale,
+             "b": {"c": rng.normal(size=(5,)).astype(np.float32) * scale}}
+    t = [torch.nn.Parameter(torch.zeros(3, 4)), torch.nn.Parameter(torch.zeros(5))]
+    t[0].grad = torch.from_numpy(grads["a"].copy())
+    t[1].grad = torch.from_numpy(grads["b"]["c"].copy())
+    want_norm = float(torch.nn.utils.clip_grad_norm_(t, max_norm=5.0))
+    clipped, norm = vt.clip_grad_norm(jax.tree_util.tree_map(jnp.asarray, grads), 5.0)
+    assert float(norm) == pytest.approx(want_norm, rel=1e-6)
+    np.testing.assert_allclose(clipped["a"], t[0].grad.numpy(), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(clipped["b"]["c"], t[1].grad.numpy(), rtol=1e-6, atol=1e-9)
+
+
+def test_adamw_clip_cosine_updates_match_torch(rng):
+  """Six updates of AdamW + clip_grad_norm_(5) + per-iteration cosine, as train_vfi.py."""
+  total = 6
+  init = {"w": rng.normal(size=(4, 3)).astype(np.float32), "b": rng.normal(size=(3,)).astype(np.float32)}
+  t_params = [torch.nn.Parameter(torch.from_numpy(init["w"].copy())),
+              torch.nn.Parameter(torch.from_numpy(init["b"].copy()))]
+  opt = torch.optim.AdamW(t_params, lr=1e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-2)
+  sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=1e-3)
+  schedule = vt.cosine_schedule(1e-2, 1e-3, total)
+  tx = vt.make_optimizer(schedule)
+  params = jax.tree_util.tree_map(jnp.asarray, init)
+  opt_state = tx.init(params)
+  for k in range(total):
+    scale = 20.0 if k % 2 else 0.5  # alternate clipped and unclipped steps
+    g = {"w": rng.normal(size=(4, 3)).astype(np.float32) * scale,
+         "b": rng.normal(size=(3,)).astype(np.float32) * scale}
+    t_params[0].grad = torch.from_numpy(g["w"].copy())
+    t_params[1].grad = torch.from_numpy(g["b"].copy())
+    torch.nn.utils.clip_grad_norm_(t_params, max_norm=5.0)
+    opt.step()
+    sched.step()
+    clipped, _ = vt.clip_grad_norm(jax.tree_util.tree_map(jnp.asarray, g), 5.0)
+    updates, opt_state = tx.update(clipped, opt_state, params)
+    params = jax.tree_util.tree_map(lambda p, u: p + u, params, updates)
+  np.testing.assert_allclose(params["w"], t_params[0].detach().numpy(), rtol=0, atol=1e-6)
+  np.testing.assert_allclose(params["b"], t_params[1].detach().numpy(), rtol=0, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def fake_split(rng, n_frames=8, h=30, w=50):
+  """An in-memory FrameSplit: random frames, consecutive triplets."""
+  frames = [{"image": rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)} for _ in range(n_frames)]
+  triplets = np.array([(i - 1, i, i + 1) for i in range(1, n_frames - 1)], np.int64)
+  return pipeline.FrameSplit(source=frames, triplets=triplets, name="fake")
+
+
+def test_reader_resizes_with_cv2_inter_linear(rng):
+  split = fake_split(rng)
+  reader = vt.TripletReader(split, 16, 32)
+  trip = reader.triplet(2)
+  assert trip.shape == (3, 16, 32, 3) and trip.dtype == np.uint8
+  for k, i in enumerate(split.triplets[2]):
+    want = cv2.resize(split.source[i]["image"], (32, 16), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(trip[k], want)
+
+
+def test_apply_augmentation_by_hand(rng):
+  frames = rng.integers(0, 256, size=(3, 10, 12, 3), dtype=np.uint8)
+  crop = (4, 6)
+  plain = vt.Augmentation(y0=3, x0=5, swap_rgb=False, vflip=False, hflip=False, reverse_time=False)
+  base = frames[:, 3:7, 5:11]
+  np.testing.assert_array_equal(vt.apply_augmentation(frames, plain, crop), base)
+  cases = {"swap_rgb": base[..., ::-1], "vflip": base[:, ::-1], "hflip": base[:, :, ::-1],
+           "reverse_time": base[[2, 1, 0]]}
+  for field, want in cases.items():
+    aug = vt.Augmentation(**dict(vars(plain), **{field: True}))
+    np.testing.assert_array_equal(vt.apply_augmentation(frames, aug, crop), want)
+  every = vt.Augmentation(3, 5, True, True, True, True)
+  np.testing.assert_array_equal(vt.apply_augmentation(frames, every, crop),
+                                base[::-1, ::-1, ::-1, ::-1])
+
+
+def test_augmentation_draws():
+  rng = np.random.default_rng(0)
+  draws = [vt.sample_augmentation(rng, 16, 32, (8, 20)) for _ in range(4000)]
+  for field, p in (("swap_rgb", 0.5), ("vflip", 0.3), ("hflip", 0.5), ("reverse_time", 0.5)):
+    assert abs(np.mean([getattr(d, field) for d in draws]) - p) < 0.03
+  assert {d.y0 for d in draws} == set(range(9)) and {d.x0 for d in draws} == set(range(13))
+  with pytest.raises(ValueError, match="does not fit"):
+    vt.sample_augmentation(rng, 16, 32, (20, 8))
+
+
+def test_batches_are_deterministic_and_shard_consistently(rng):
+  split = fake_split(rng, n_frames=10)
+  reader = vt.TripletReader(split, 16, 32)
+  make = lambda **kw: vt.VFIInput(reader, crop=(8, 16), global_batch_size=4, seed=7, **kw)
+  data = make()
+  assert data.steps_per_epoch == 2
+  a, b = data.batch(3), make().batch(3)
+  for k in ("img0", "imgt", "img1", "index"):
+    np.testing.assert_array_equal(a[k], b[k])
+  assert a["img0"].shape == (4, 8, 16, 3) and a["img0"].dtype == np.float32
+  assert 0.0 <= a["img0"].min() and a["img0"].max() <= 1.0
+  assert not np.array_equal(a["img0"], data.batch(2)["img0"])
+  # Steps 0 and 1 (epoch 0) use disjoint triplets.
+  assert not set(data.batch(0)["index"]) & set(data.batch(1)["index"])
+  # Two processes' halves laid end to end are the one-process batch.
+  halves = [make(process_index=p, process_count=2).batch(3) for p in (0, 1)]
+  for k in ("img0", "imgt", "img1", "index"):
+    np.testing.assert_array_equal(np.concatenate([h[k] for h in halves]), a[k])
+  # The prefetching iterator yields the same batches.
+  it = list(data.iterate(1, 4))
+  for s, batch in zip(range(1, 4), it):
+    np.testing.assert_array_equal(batch["imgt"], data.batch(s)["imgt"])
+
+
+# ----------------------------------------------------------------------------- initialisation
+
+
+def test_init_from_pth_and_pretrained_dir(tmp_path):
+  params = vt.init_params("small", 3)
+  state_dict = {k: torch.from_numpy(np.ascontiguousarray(v))
+                for k, v in ifrnet.ifrnet_to_torch({"params": params}).items()}
+  torch.save({"VFI": state_dict, "height": 192, "width": 640, "vfi_scale": "small"},
+             tmp_path / "vfi.pth")
+  got = vt.load_init_params(str(tmp_path / "vfi.pth"), "small")
+  jax.tree_util.tree_map(np.testing.assert_array_equal, got, jax.device_get(params))
+  with pytest.raises(ValueError, match="IFRNet-small"):
+    vt.load_init_params(str(tmp_path / "vfi.pth"), "large")
+  pretrained_io.save_pretrained(str(tmp_path / "dir"), {"vfi": {"params": params}},
+                                metadata={"vfi_size": "small"})
+  got = vt.load_init_params(str(tmp_path / "dir"), "small")
+  jax.tree_util.tree_map(np.testing.assert_array_equal, got, jax.device_get(params))
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+  root = tmp_path_factory.mktemp("vfi_data")
+  synthetic_tfds.prepare(str(root), "tiny")  # 48×160, 4 train and 2 test triplets
+  return str(root)
+
+
+def tiny_config(root):
+  c = load_config("synthetic")
+  c.data_dir = root
+  c.synthetic_config = "tiny"
+  c.height, c.width = 48, 160
+  c.crop_height, c.crop_width = 32, 64  # IFRNet internal 32×32
+  c.batch_size = 2
+  c.total_steps = 4
+  c.lr, c.eta_min = 1e-3, 1e-4
+  c.log_every = 1
+  c.checkpoint_every = 2
+  c.eval_batch_size = 2
+  c.num_workers = 1
+  return c
+
+
+def test_train_steps_reduce_the_loss(tiny_root):
+  c = tiny_config(tiny_root)
+  split = pipeline.open_split(synthetic_tfds.prepare(tiny_root, "tiny").data_dir, "train")
+  data = vt.VFIInput(vt.TripletReader(split, c.height, c.width), crop=(c.crop_height, c.crop_width),
+                     global_batch_size=c.batch_size, seed=c.seed)
+  mesh = vt.make_mesh()
+  step_fn, tx, _ = vt.jit_train_step(vt.step_key(c, c.total_steps, mesh))
+  replicated, sharded = vt.shardings(mesh)
+  state = jax.device_put(vt.create_train_state(vt.init_params(c.vfi_size, 0), tx, 0), replicated)
+  batch = {k: jax.device_put(v, sharded) for k, v in data.batch(0).items() if k != "index"}
+  losses = []
+  for _ in range(6):
+    state, metrics = step_fn(state, batch)
+    losses.append(float(metrics["loss"]))
+  assert np.all(np.isfinite(losses))
+  assert losses[-1] < 0.95 * losses[0], losses
+  assert step_fn._cache_size() == 1  # placed like the outputs: no retrace
+  assert int(state.step) == 6 and int(state.opt_state[0].count) == 6
+  assert float(metrics["learning_rate"]) == pytest.approx(float(vt.cosine_schedule(1e-3, 1e-4, 4)(5)))
+
+
+def test_train_vfi_resumes_exactly_and_writes_weights(tiny_root, tmp_path):
+  c = tiny_config(tiny_root)
+  full = vt.train_vfi(c, str(tmp_path / "full"))
+  assert int(full["state"].step) == 4
+
+  part = vt.train_vfi(c, str(tmp_path / "split"), stop_at=2)
+  assert int(part["state"].step) == 2 and part["weights_dir"] is None
+  assert not os.path.exists(tmp_path / "split" / vt.WEIGHTS_DIR)
+  rest = vt.train_vfi(c, str(tmp_path / "split"))  # resumes from checkpoint 2
+  assert int(rest["state"].step) == 4
+  jax.tree_util.tree_map(np.testing.assert_array_equal, jax.device_get(rest["state"].params),
+                         jax.device_get(full["state"].params))
+  jax.tree_util.tree_map(np.testing.assert_array_equal, jax.device_get(rest["state"].opt_state),
+                         jax.device_get(full["state"].opt_state))
+
+  # The teacher the depth trainer loads, and the evaluation report.
+  networks, meta = pretrained_io.load_pretrained(full["weights_dir"])
+  jax.tree_util.tree_map(np.testing.assert_array_equal, networks["vfi"]["params"],
+                         jax.device_get(full["state"].params))
+  assert (meta["vfi_size"], meta["height"], meta["width"]) == ("small", 48, 160)
+  with open(tmp_path / "full" / vt.EVAL_FILE) as f:
+    ev = json.load(f)
+  assert ev["num_samples"] == 2 and np.isfinite(ev["psnr"]) and np.isfinite(ev["psnr_average_baseline"])
+  assert ev == full["eval"] and rest["eval"]["psnr"] == ev["psnr"]
+  rows = metric_writer.read_jsonl(tmp_path / "split" / "metrics.jsonl")
+  assert [r["step"] for r in rows if "train/loss" in r] == [1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("variant, size, hw, crop, dataset", [
+    ("L_KITTI", "large", (192, 640), (160, 576), "kitti"),
+    ("S_KITTI", "small", (192, 640), (160, 576), "kitti"),
+    ("L_CS", "large", (192, 512), (176, 480), "cityscapes"),
+    ("S_CS", "small", (192, 512), (176, 480), "cityscapes"),
+])
+def test_official_configs_and_their_step_shapes(variant, size, hw, crop, dataset):
+  c = load_config(variant)
+  assert (c.vfi_size, (c.height, c.width), (c.crop_height, c.crop_width), c.dataset) == (size, hw, crop,
+                                                                                      dataset)
+  assert (c.batch_size, c.num_epochs, c.lr, c.eta_min, c.weight_decay, c.clip_grad) == (
+      16, 150, 1e-4, 1e-5, 1e-2, 5.0)
+  if variant in ("L_KITTI", "S_CS"):  # trace (no compile) one step at the official shapes
+    mesh = vt.make_mesh()
+    step_fn, tx, _ = vt.jit_train_step(vt.step_key(c, 1000, mesh))
+    state = jax.eval_shape(lambda: vt.create_train_state(vt.init_params(size, 0), tx, 0))
+    batch = {k: jax.ShapeDtypeStruct((c.batch_size,) + crop + (3,), jnp.float32)
+             for k in ("img0", "imgt", "img1")}
+    new_state, metrics = jax.eval_shape(step_fn, state, batch)
+    assert metrics["loss"].shape == () and new_state.step.dtype == jnp.int32
+  with pytest.raises(ValueError, match="unknown VFI config"):
+    load_config("M_KITTI")
