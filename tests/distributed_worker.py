@@ -48,8 +48,9 @@ def main(out, num_processes, process_id, port):
   params = jax.tree_util.tree_map(lambda x: np.asarray(x.addressable_data(0)), state.params)
   print(f"process {process_id}: losses {losses}", flush=True)
   if process_id == 0:
-    leaves = jax.tree_util.tree_leaves(params)
-    np.savez(out, losses=np.array(losses), *[np.asarray(x) for x in leaves])
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    named = {"param:" + jax.tree_util.keystr(path): np.asarray(x) for path, x in flat}
+    np.savez(out, losses=np.array(losses), **named)
   if num_processes > 1:
     jax.distributed.shutdown()
 

@@ -1,0 +1,354 @@
+"""``compute_losses`` against the official step assembled by hand, call by call.
+
+The reference (``hand_losses`` below) follows ``train.py:process_batch``
+(REFERENCE_NOTES §8) literally: three separate VFI calls (the third on the
+flow-only path), six separate pose-network calls and eight separate encoder
+calls, each its own BatchNorm batch with the running statistics threaded from
+one call to the next in the official order, the decoders in the order D(0),
+D(pt), D(nt), the nine photometric losses in the official order, three SVDC and
+three SADC terms, and ``loss = base + 0.2·dc``. It uses only the separately
+tested pieces (models, ``geometry``, ``losses``, ``affine``), each jitted on its
+own; the affine pose conjugation and the 4×4 intrinsics are written out here.
+It never stacks or vmaps calls, which is what ``compute_losses`` does.
+
+The auto-mask tie-break noise is the one thing the reference draws at random;
+``compute_losses`` derives it from ``jax.random.split(rng, 9)`` in the order
+sf_{0,nt,pt}, mf_{0,nt,pt}, affine_{0,nt,pt} (6 keys without the affine branch),
+and the hand version uses the key of the same *term* (the official code draws
+sf_pt before sf_nt, which only matters for replaying a torch stream).
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import step_fixtures as sf
+from mono_vifi_jax import affine, geometry, losses, mono_vifi
+
+TARGETS = ("0", "nt", "pt")
+TERM_TOL = 1e-5
+STATS_TOL = 1e-5
+GRAD_TOL = 1e-4
+
+
+def _term_names(use_affine):
+  kinds = ("sf", "mf", "affine") if use_affine else ("sf", "mf")
+  return [f"{k}_{x}" for k in kinds for x in TARGETS]
+
+
+# ---------------------------------------------------------------------------
+# The official step, one call at a time.
+# ---------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def _pieces():
+  """Each network (and loss) call jitted on its own, compiled once per shape."""
+  nets = sf.nets()
+
+  def bn_net(module, train):
+    if train:
+      def call(params, stats, x):
+        out, upd = module.apply({"params": params, "batch_stats": stats}, x, train=True,
+                                mutable=["batch_stats"])
+        return out, upd["batch_stats"]
+    else:
+      def call(params, stats, x):
+        return module.apply({"params": params, "batch_stats": stats}, x, train=False), stats
+    return jax.jit(call)
+
+  def embt(x):
+    return jnp.full((x.shape[0], 1, 1, 1), 0.5, jnp.float32)
+
+  def vfi(variables, x0, x1):
+    out = nets.vfi.apply(variables, x0, x1, embt(x0))
+    return out["pred"], out["flow0"], out["flow1"], out["mask"]
+
+  def vfi_flows(variables, x0, x1):  # the official onlyFlow=True call
+    return nets.vfi.apply(variables, x0, x1, embt(x0), method="flows")
+
+  def base(disp, target, src_prev, src_next, t_prev, t_next, k, inv_k, key, mask):
+    depth = geometry.disp_to_depth(disp)[1]  # generate_images_pred
+    warped = [geometry.reproject(src_prev, depth, k, inv_k, t_prev),
+              geometry.reproject(src_next, depth, k, inv_k, t_next)]
+    return losses.base_loss(disp, target, warped, [src_prev, src_next], key, mask)
+
+  return {
+      "encoder": {t: bn_net(nets.encoder, t) for t in (True, False)},
+      "pose_encoder": {t: bn_net(nets.pose_encoder, t) for t in (True, False)},
+      "vfi": jax.jit(vfi),
+      "vfi_flows": jax.jit(vfi_flows),
+      "pose": jax.jit(lambda p, f: nets.pose.apply({"params": p}, f)),
+      # depth and depth_mf are the same module definition with different params.
+      "decoder": jax.jit(lambda p, f: nets.depth.apply({"params": p}, f)),
+      "fusion": jax.jit(lambda p, *a: nets.fusion_module.apply({"params": p}, *a)),
+      "base": jax.jit(base),
+      "si": jax.jit(losses.si_log_loss),
+      "sadc": jax.jit(affine.sadc_loss),
+      "affine_image": jax.jit(affine.affine_image),
+  }
+
+
+def _conjugate(t, rc):
+  """The official affine pose: [[Rc·R·Rc⁻¹, Rc·t], [0 0 0 0]] (row 3 all zeros)."""
+  rot = jnp.matmul(rc, jnp.matmul(t[:, :3, :3], jnp.linalg.inv(rc)))
+  trans = jnp.matmul(rc, t[:, :3, 3:4])
+  return jnp.zeros_like(t).at[:, :3, :3].set(rot).at[:, :3, 3:4].set(trans)
+
+
+def hand_losses(params, batch_stats, vfi_vars, batch, rng, *, use_affine=True, train=True):
+  """``process_batch`` as the official code runs it. Returns ``(loss, (stats, terms))``."""
+  pc = _pieces()
+  enc, pose_enc = pc["encoder"][train], pc["pose_encoder"][train]
+  c = jnp.asarray(batch["frames"])
+  a = jnp.asarray(batch["frames_aug"])
+  img_n1, img_0, img_p1 = c[:, 0], c[:, 1], c[:, 2]
+  aug_n1, aug_0, aug_p1 = a[:, 0], a[:, 1], a[:, 2]
+  k4 = np.tile(np.eye(4, dtype=np.float32), (batch["K"].shape[0], 1, 1))
+  k4[:, :3, :3] = batch["K"]
+  # The dataset's inv_K is numpy's pinv; jnp's differs from it by ~2e-7, which
+  # shifts the reprojections systematically by ~1e-5 px and the photometric
+  # terms by up to ~2e-5 (relative) at this size. compute_losses takes jnp's,
+  # and so does this comparison (test_intrinsics_inverse checks the two agree).
+  inv_k4 = jnp.linalg.pinv(jnp.asarray(k4))
+  keys = dict(zip(_term_names(use_affine), jax.random.split(rng, 9 if use_affine else 6)))
+  terms = {}
+
+  def base(name, disp, target, srcs, t_prev, t_next, mask=None):
+    value, parts = pc["base"](disp, target, srcs[0], srcs[1], t_prev, t_next, k4, inv_k4,
+                              keys[name], mask)
+    terms[f"base/{name}"] = value
+    for part, v in parts.items():
+      terms[f"{part}/{name}"] = v
+    return value
+
+  # 1. VFI, under no_grad, on the non-augmented frames.
+  img_nt, flow_nt_n1, flow_nt_0, mask_nt = pc["vfi"](vfi_vars, img_n1, img_0)
+  img_pt, flow_pt_0, flow_pt_p1, mask_pt = pc["vfi"](vfi_vars, img_0, img_p1)
+  flow_0_n1, flow_0_p1, mask_01 = pc["vfi_flows"](vfi_vars, img_n1, img_p1)
+
+  # 2. Six pose calls, each its own BatchNorm batch, the earlier frame first.
+  pose_stats = batch_stats["pose_encoder"]
+
+  def predict_poses(x0, x1):
+    nonlocal pose_stats
+    feats, pose_stats = pose_enc(params["pose_encoder"], pose_stats,
+                                 jnp.concatenate([x0, x1], axis=-1))
+    axisangle, translation = pc["pose"](params["pose"], feats)
+    return (geometry.transformation_from_parameters(axisangle[:, 0], translation[:, 0], False),
+            geometry.transformation_from_parameters(axisangle[:, 0], translation[:, 0], True))
+
+  _, pose_0_n1 = predict_poses(aug_n1, aug_0)
+  pose_0_p1, _ = predict_poses(aug_0, aug_p1)
+  _, pose_nt_n1 = predict_poses(img_n1, img_nt)
+  pose_nt_p1, _ = predict_poses(img_nt, img_p1)
+  _, pose_pt_n1 = predict_poses(img_n1, img_pt)
+  pose_pt_p1, _ = predict_poses(img_pt, img_p1)
+  poses = {"0": (pose_0_n1, pose_0_p1), "nt": (pose_nt_n1, pose_nt_p1),
+           "pt": (pose_pt_n1, pose_pt_p1)}
+
+  enc_stats = batch_stats["encoder"]
+
+  def encode(x):
+    nonlocal enc_stats
+    feats, enc_stats = enc(params["encoder"], enc_stats, x)
+    return feats
+
+  depth_of = lambda disp: geometry.disp_to_depth(disp)[1]
+
+  # 3-4. Single-frame depth: E(a0), E(nt), E(pt); D(0), D(pt), D(nt); base losses.
+  feats_0, feats_nt, feats_pt = encode(aug_0), encode(img_nt), encode(img_pt)
+  disp = {"0": pc["decoder"](params["depth"], feats_0)}
+  disp["pt"] = pc["decoder"](params["depth"], feats_pt)
+  disp["nt"] = pc["decoder"](params["depth"], feats_nt)
+  targets = {"0": img_0, "nt": img_nt, "pt": img_pt}
+  loss_base = 0.0
+  for x in ("0", "pt", "nt"):  # the official order
+    loss_base += base(f"sf_{x}", disp[x], targets[x], (img_n1, img_p1), *poses[x])
+
+  # 5. Multi-frame depth with the shared encoder: E(a−1), E(a1), three fusions.
+  feats_n1, feats_p1 = encode(aug_n1), encode(aug_p1)
+  fused = {
+      "0": pc["fusion"](params["fusion_module"], feats_n1, feats_0, feats_p1, flow_0_n1,
+                        flow_0_p1, mask_01),
+      "nt": pc["fusion"](params["fusion_module"], feats_n1, feats_nt, feats_0, flow_nt_n1,
+                         flow_nt_0, mask_nt),
+      "pt": pc["fusion"](params["fusion_module"], feats_0, feats_pt, feats_p1, flow_pt_0,
+                         flow_pt_p1, mask_pt),
+  }
+  disp_mf = {x: pc["decoder"](params["depth_mf"], fused[x]) for x in TARGETS}
+
+  # 6. Multi-frame base losses and SVDC.
+  loss_dc = 0.0
+  for x in TARGETS:
+    loss_base += base(f"mf_{x}", disp_mf[x], targets[x], (img_n1, img_p1), *poses[x])
+    terms[f"svdc/{x}"] = pc["si"](depth_of(disp[x]), depth_of(disp_mf[x]))
+    loss_dc += terms[f"svdc/{x}"]
+
+  # 7. The affine branch: E(ra0), E(nta), E(pta), in that order.
+  if use_affine:
+    angle, box, ratio = (jnp.asarray(batch[k]) for k in ("angle", "box", "ratio"))
+    r = jnp.asarray(batch["frames_affine"])
+    rc = jnp.asarray(batch["Rc"])
+    mask_rec = jnp.asarray(batch["valid_mask_rec"])
+    mask_cons = jnp.asarray(batch["valid_mask_cons"])
+    views = {"0": (jnp.asarray(batch["frame_affine_aug"]), r[:, 1])}
+    for x in TARGETS:
+      if x != "0":
+        view = pc["affine_image"](targets[x], angle, box)
+        views[x] = (view, view)
+      disp_a = pc["decoder"](params["depth"], encode(views[x][0]))
+      t_prev, t_next = (_conjugate(t, rc) for t in poses[x])
+      loss_base += base(f"affine_{x}", disp_a, views[x][1], (r[:, 0], r[:, 2]), t_prev, t_next,
+                        mask_rec)
+      terms[f"sadc/{x}"] = pc["sadc"](depth_of(disp_a), depth_of(disp[x]), depth_of(disp_mf[x]),
+                                      mask_cons, angle, box, ratio)
+      loss_dc += terms[f"sadc/{x}"]
+
+  loss = loss_base + 0.2 * loss_dc
+  terms.update(loss=loss, loss_base=loss_base, loss_dc=loss_dc)
+  return loss, ({"encoder": enc_stats, "pose_encoder": pose_stats}, terms)
+
+
+# ---------------------------------------------------------------------------
+# Fixtures: each expensive evaluation once per module.
+# ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def inputs():
+  params, stats, vfi = sf.split_variables(sf.variables())
+  return params, stats, vfi, sf.batch(), sf.loss_key()
+
+
+@pytest.fixture(scope="module")
+def ours_train(inputs):
+  (loss, (stats, terms, outputs)), grads = sf.jit_loss_and_grad(True)(*inputs)
+  return sf.to_numpy((loss, stats, terms, outputs, grads))
+
+
+@pytest.fixture(scope="module")
+def hand_train(inputs):
+  fn = jax.value_and_grad(functools.partial(hand_losses, use_affine=True, train=True),
+                          has_aux=True)
+  (loss, (stats, terms)), grads = fn(*inputs)
+  return sf.to_numpy((loss, stats, terms, grads))
+
+
+@pytest.fixture(scope="module")
+def eval_no_affine(inputs):
+  """(jitted, eager, hand) results of the use_affine=False, train=False path."""
+  kw = dict(nets=sf.nets(), use_affine=False, train=False)
+  jitted = jax.jit(functools.partial(mono_vifi.compute_losses, **kw))(*inputs)
+  eager = mono_vifi.compute_losses(*inputs, **kw)
+  hand = hand_losses(*inputs, use_affine=False, train=False)
+  return sf.to_numpy((jitted, eager, hand))
+
+
+def _assert_terms(got, want, tol=TERM_TOL):
+  assert set(got) == set(want)
+  n_pixels = sf.B * sf.H * sf.W
+  for name in sorted(want):
+    if name.startswith("automask_fraction/"):
+      # A count of pixels: one pixel whose near-tie flips moves it by 1/n.
+      np.testing.assert_allclose(got[name], want[name], atol=1.5 / n_pixels, err_msg=name)
+    else:
+      assert sf.rel_err(got[name], want[name]) <= tol, (name, got[name], want[name])
+
+
+def _assert_trees(got, want, tol, what):
+  got_leaves = jax.tree_util.tree_leaves_with_path(got)
+  want_leaves = jax.tree_util.tree_leaves(want)
+  assert len(got_leaves) == len(want_leaves)
+  assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+  worst = max((sf.rel_err(g, w), jax.tree_util.keystr(p))
+              for (p, g), w in zip(got_leaves, want_leaves))
+  assert worst[0] <= tol, f"{what}: worst relative error {worst[0]:.2e} at {worst[1]}"
+
+
+# ---------------------------------------------------------------------------
+# Tests.
+# ---------------------------------------------------------------------------
+
+def test_loss_and_every_term_match_the_hand_assembly(ours_train, hand_train):
+  loss, _, terms, _, _ = ours_train
+  h_loss, _, h_terms, _ = hand_train
+  assert np.isfinite(loss) and loss > 0
+  assert sf.rel_err(loss, h_loss) <= TERM_TOL
+  _assert_terms(terms, h_terms)
+  # All 9 + 3 + 3 terms are there and add up as the reference's loss does.
+  base = sum(terms[f"base/{n}"] for n in _term_names(True))
+  dc = sum(terms[f"{k}/{x}"] for k in ("svdc", "sadc") for x in TARGETS)
+  np.testing.assert_allclose(terms["loss"], base + 0.2 * dc, rtol=1e-6)
+
+
+def test_running_statistics_follow_the_official_call_order(inputs, ours_train, hand_train):
+  _, stats, _, outputs, _ = ours_train
+  _, h_stats, _, _ = hand_train
+  _assert_trees(stats, h_stats, STATS_TOL, "running statistics")
+
+  # The check has teeth: the statistics moved, and the same eight encoder
+  # calls in reverse order give clearly different ones.
+  params, in_stats, _, batch, _ = inputs
+  bn = lambda tree: tree["encoder"]["layer1.0"]["bn1"]["mean"]
+  assert sf.rel_err(bn(stats["encoder"]), bn(in_stats["encoder"])) > 1e-2
+  nt, pt = jnp.asarray(outputs["vfi/nt"]), jnp.asarray(outputs["vfi/pt"])
+  aff = lambda x: _pieces()["affine_image"](x, batch["angle"], batch["box"])
+  calls = [batch["frames_aug"][:, 1], nt, pt, batch["frames_aug"][:, 0], batch["frames_aug"][:, 2],
+           batch["frame_affine_aug"], aff(nt), aff(pt)]
+  rev = in_stats["encoder"]
+  for x in calls[::-1]:
+    _, rev = _pieces()["encoder"][True](params["encoder"], rev, jnp.asarray(x))
+  assert sf.rel_err(bn(rev), bn(h_stats["encoder"])) > 1e-3
+
+
+def test_gradients_match_the_hand_assembly(ours_train, hand_train):
+  grads = ours_train[4]
+  h_grads = hand_train[3]
+  _assert_trees(grads, h_grads, GRAD_TOL, "gradients")
+  # Every trained network receives a gradient.
+  for name in mono_vifi.TRAINED:
+    assert max(np.max(np.abs(g)) for g in jax.tree_util.tree_leaves(grads[name])) > 0, name
+
+
+def test_outputs_for_pictures(ours_train):
+  _, _, _, outputs, _ = ours_train
+  for key in ("disp/0", "disp_mf/0"):
+    assert outputs[key].shape == (sf.B, sf.H, sf.W, 1)
+    assert np.all((outputs[key] > 0) & (outputs[key] < 1))
+  for key in ("vfi/nt", "vfi/pt"):
+    assert outputs[key].shape == (sf.B, sf.H, sf.W, 3)
+    assert np.all((outputs[key] >= 0) & (outputs[key] <= 1))
+
+
+def test_no_affine_eval_mode_matches_hand_assembly(inputs, eval_no_affine):
+  (loss, (stats, terms, _)), _, (h_loss, (_, h_terms)) = eval_no_affine
+  assert sf.rel_err(loss, h_loss) <= TERM_TOL
+  _assert_terms(terms, h_terms)
+  assert not any(k.startswith("sadc/") or "affine" in k for k in terms)
+  np.testing.assert_allclose(terms["loss"], terms["loss_base"] + 0.2 * terms["loss_dc"],
+                             rtol=1e-6)
+  # Eval mode leaves the running statistics exactly as they were.
+  for got, want in zip(jax.tree_util.tree_leaves(stats), jax.tree_util.tree_leaves(inputs[1])):
+    np.testing.assert_array_equal(got, want)
+
+
+def test_jit_matches_no_jit(eval_no_affine):
+  (loss, (stats, terms, outputs)), (e_loss, (e_stats, e_terms, e_outputs)), _ = eval_no_affine
+  assert sf.rel_err(loss, e_loss) <= TERM_TOL
+  _assert_terms(terms, e_terms)
+  _assert_trees(stats, e_stats, 0.0, "running statistics")
+  _assert_trees(outputs, e_outputs, 1e-5, "outputs")
+
+
+def test_intrinsics_inverse_is_numpy_pinv():
+  """compute_losses builds K⁻¹ with jnp's pinv; the dataset's inv_K is numpy's."""
+  k3 = sf.batch()["K"]
+  k, inv_k = mono_vifi.intrinsics_4x4(jnp.asarray(k3))
+  want = np.tile(np.eye(4, dtype=np.float32), (k3.shape[0], 1, 1))
+  want[:, :3, :3] = k3
+  np.testing.assert_array_equal(k, want)
+  np.testing.assert_allclose(inv_k, np.linalg.pinv(want), rtol=0, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(inv_k) @ want, np.broadcast_to(np.eye(4), want.shape),
+                             atol=1e-6)
