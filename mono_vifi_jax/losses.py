@@ -12,6 +12,7 @@ from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 Array = jax.Array
 
@@ -38,15 +39,13 @@ def _drop_channel(x: Array) -> Array:
 def _avg_pool3x3(x: Array) -> Array:
   """3x3, stride 1, VALID mean over (H, W) of ``[..., H + 2, W + 2, C]``.
 
-  Sums the nine taps in row-major order and divides by 9, like PyTorch's
-  ``AvgPool2d(3, 1)``.
+  PyTorch's ``AvgPool2d(3, 1)``: the nine taps summed by ``reduce_window``,
+  then divided by 9. (Summing nine shifted slices instead gives the same
+  values but a backward pass of nine pads that XLA's CPU fusions recompute,
+  5× slower.)
   """
-  hh, ww = x.shape[-3] - 2, x.shape[-2] - 2
-  total = 0.0
-  for dy in range(3):
-    for dx in range(3):
-      total = total + x[..., dy:dy + hh, dx:dx + ww, :]
-  return total / 9.0
+  window = (1,) * (x.ndim - 3) + (3, 3, 1)
+  return lax.reduce_window(x, 0.0, lax.add, window, (1,) * x.ndim, "VALID") / 9.0
 
 
 def _reflect_pad1(x: Array) -> Array:

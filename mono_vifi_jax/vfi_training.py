@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mono_vifi_jax import checkpoint, metric_writer, pretrained_io, vfi_losses
+from mono_vifi_jax import checkpoint, metric_writer, pretrained_io, vfi_losses, xla_options
 from mono_vifi_jax.data import pipeline
 from mono_vifi_jax.models import ifrnet
 
@@ -200,8 +200,8 @@ def jit_train_step(key: _StepKey):
     fn = lambda state, batch: train_step(state, batch, model=ifrnet.IFRNet(key.size), tx=tx,
                                          schedule=schedule, clip_norm=key.clip_norm)
     replicated, sharded = shardings(key.mesh)
-    step = jax.jit(fn, in_shardings=(replicated, sharded), out_shardings=(replicated, replicated),
-                   donate_argnums=(0,))
+    step = xla_options.jit(fn, in_shardings=(replicated, sharded),
+                           out_shardings=(replicated, replicated), donate_argnums=(0,))
     _STEP_CACHE[key] = (step, tx, schedule)
   return _STEP_CACHE[key]
 
@@ -408,7 +408,7 @@ def _eval_fn(size: str, mesh) -> Callable:
       return mse(pred), mse(average)
 
     replicated, sharded = shardings(mesh)
-    _EVAL_CACHE[key] = jax.jit(fn, in_shardings=(replicated, sharded), out_shardings=replicated)
+    _EVAL_CACHE[key] = xla_options.jit(fn, in_shardings=(replicated, sharded), out_shardings=replicated)
   return _EVAL_CACHE[key]
 
 
@@ -471,7 +471,7 @@ def init_params(size: str, seed: int) -> Any:
     model = ifrnet.IFRNet(size)
     x = jnp.zeros((1, 16, 32, 3), jnp.float32)
     t = jnp.full((1, 1, 1, 1), EMBT, jnp.float32)
-    _INIT_CACHE[size] = jax.jit(lambda key: model.init(key, x, x, t)["params"])
+    _INIT_CACHE[size] = xla_options.jit(lambda key: model.init(key, x, x, t)["params"])
   return _INIT_CACHE[size](jax.random.key(int(seed), impl="rbg"))
 
 

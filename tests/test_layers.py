@@ -49,6 +49,38 @@ def test_conv_transpose_k4_s2_p1(rng, in_hw):
   assert max_rel_err(out, to_nhwc(t(to_nchw(x)))) < 1e-5
 
 
+@pytest.mark.parametrize("cfg", [dict(k=3, s=2, p=1), dict(k=4, s=2, p=0), dict(k=2, s=2, p=0)])
+def test_conv_transpose_general_path(rng, cfg):
+  """Settings other than k4 s2 p1 take the dilated-convolution path."""
+  x = rng.standard_normal((2, 4, 6, 5)).astype(np.float32)
+  t = torch.nn.ConvTranspose2d(5, 3, cfg["k"], cfg["s"], cfg["p"])
+  m = L.ConvTranspose2d(3, cfg["k"], cfg["s"], cfg["p"])
+  v = _convert_and_apply(m, t, x)
+  want = to_nhwc(t(to_nchw(x)))
+  out = m.apply(v, x)
+  assert out.shape == want.shape
+  assert max_rel_err(out, want) < 1e-5
+
+
+def test_subpixel_transpose_conv_equals_dilated_form_and_gradients(rng):
+  """The sub-pixel k4 s2 p1 path equals the dilated convolution, values and VJPs."""
+  x = jnp.asarray(rng.standard_normal((2, 5, 7, 4)), jnp.float32)
+  kern = jnp.asarray(rng.standard_normal((4, 4, 4, 3)), jnp.float32)
+
+  def dilated(x, k):
+    return jax.lax.conv_general_dilated(
+        x, jnp.flip(k, (0, 1)), (1, 1), ((2, 2), (2, 2)), lhs_dilation=(2, 2),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=jax.lax.Precision.HIGHEST)
+
+  want, vjp_want = jax.vjp(dilated, x, kern)
+  got, vjp_got = jax.vjp(L.subpixel_transpose_conv, x, kern)
+  assert got.shape == (2, 10, 14, 3)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  cot = jnp.asarray(rng.standard_normal(want.shape), jnp.float32)
+  for g, w in zip(vjp_got(cot), vjp_want(cot)):
+    np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-4)
+
+
 class _BN(nn.Module):
   @nn.compact
   def __call__(self, x, *, train):
@@ -96,6 +128,18 @@ def test_pools(rng):
   np.testing.assert_allclose(L.max_pool_3x3_s2(x), to_nhwc(ref), atol=1e-6)
   ref = torch.nn.AvgPool2d(3, 2, 1, count_include_pad=True)(to_nchw(x))
   np.testing.assert_allclose(L.avg_pool_3x3_s2(x), to_nhwc(ref), atol=1e-6)
+
+
+@pytest.mark.parametrize("hw", [(8, 12), (7, 10)])
+def test_max_pool_gradient_is_torch_exact(rng, hw):
+  """First-maximum routing and output-order sums, ties included (ReLU zeros, repeats)."""
+  x = np.maximum(rng.standard_normal((2, *hw, 3)), 0.0).astype(np.float32)
+  x[0, 2:5, 2:5, 0] = 1.5  # a plateau: ties inside and across windows
+  g = rng.standard_normal((2, (hw[0] + 1) // 2, (hw[1] + 1) // 2, 3)).astype(np.float32)
+  xt = to_nchw(x).contiguous().requires_grad_()
+  F.max_pool2d(xt, 3, 2, 1).backward(to_nchw(g))
+  got = jax.vjp(L.max_pool_3x3_s2, jnp.asarray(x))[1](jnp.asarray(g))[0]
+  np.testing.assert_array_equal(np.asarray(got), to_nhwc(xt.grad))
 
 
 def test_torch_default_init_bounds():

@@ -119,6 +119,10 @@ class ConvTranspose2d(nn.Module):
   ``stride``, padded by ``dilation·(k−1)−padding`` per side, with the spatially
   flipped kernel. For k=4, s=2, p=1 the output is exactly 2× the input.
 
+  That setting (IFRNet's upsampler) is computed without the dilated zeros, as
+  a sub-pixel convolution (``subpixel_transpose_conv``): the same products
+  and sums, a quarter of the multiplications, and a much faster backward pass.
+
   The ``transpose_kernel`` leaf is PyTorch's ``[I, O, kh, kw]`` weight transposed
   to ``[kh, kw, I, O]`` (not flipped: the flip happens here).
   """
@@ -138,14 +142,56 @@ class ConvTranspose2d(nn.Module):
     fan_in = self.features * kh * kw
     kernel = self.param("transpose_kernel", torch_uniform_init(fan_in), (kh, kw, in_ch, self.features))
     dtype = self.dtype or x.dtype
-    y = lax.conv_general_dilated(
-        x.astype(dtype), jnp.flip(kernel, (0, 1)).astype(dtype), window_strides=(1, 1),
-        padding=((kh - 1 - ph, kh - 1 - ph), (kw - 1 - pw, kw - 1 - pw)),
-        lhs_dilation=_pair(self.stride), dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        precision=lax.Precision.HIGHEST)
+    if (kh, kw, ph, pw) == (4, 4, 1, 1) and _pair(self.stride) == (2, 2):
+      y = subpixel_transpose_conv(x.astype(dtype), kernel.astype(dtype))
+    else:
+      y = lax.conv_general_dilated(
+          x.astype(dtype), jnp.flip(kernel, (0, 1)).astype(dtype), window_strides=(1, 1),
+          padding=((kh - 1 - ph, kh - 1 - ph), (kw - 1 - pw, kw - 1 - pw)),
+          lhs_dilation=_pair(self.stride), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+          precision=lax.Precision.HIGHEST)
     if self.use_bias:
       y = y + self.param("bias", torch_uniform_init(fan_in), (self.features,)).astype(dtype)
     return y
+
+
+# Sub-pixel taps of a k=4, s=2, p=1 transposed convolution along one axis:
+# output row 2m+a reads input rows m−1, m, m+1 (window position 0, 1, 2) with
+# kernel taps _SUBPIXEL_TAPS[a][position] (−1: no tap). From o = 2i − 1 + k.
+_SUBPIXEL_TAPS = ((3, 1, -1), (-1, 2, 0))
+
+
+def _subpixel_selector(dtype) -> Array:
+  """One-hot ``[2 (parity), 3 (window position), 4 (kernel tap)]``."""
+  sel = [[[1.0 if tap == k else 0.0 for k in range(4)] for tap in row] for row in _SUBPIXEL_TAPS]
+  return jnp.asarray(sel, dtype)
+
+
+def subpixel_transpose_conv(x: Array, kernel: Array) -> Array:
+  """``conv_transpose2d(k=4, stride=2, padding=1)`` (no bias) as one 3×3 convolution.
+
+  Each of the four output parities (a, b) ∈ {0,1}² is a 3×3 convolution of the
+  1-padded input whose taps are the matching entries of the 4×4 kernel; the
+  four are one convolution with 4·O output channels, interleaved into the 2×
+  grid (depth-to-space). Equal to the dilated form up to summation order.
+
+  Args:
+    x: ``[N, H, W, I]``.
+    kernel: ``[4, 4, I, O]`` (PyTorch's ``[I, O, 4, 4]`` transposed, unflipped).
+  Returns:
+    ``[N, 2H, 2W, O]``.
+  """
+  n, h, w, _ = x.shape
+  i, o = kernel.shape[2:]
+  sel = _subpixel_selector(kernel.dtype)
+  # k3[p, q, I, a, b, O] = Σ_{k,l} sel[a, p, k] · sel[b, q, l] · kernel[k, l, I, O]
+  k3 = jnp.einsum("apk,bql,klio->pqiabo", sel, sel, kernel,
+                  precision=lax.Precision.HIGHEST).reshape(3, 3, i, 4 * o)
+  y = lax.conv_general_dilated(x, k3, window_strides=(1, 1), padding=((1, 1), (1, 1)),
+                               dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                               precision=lax.Precision.HIGHEST)
+  y = y.reshape(n, h, w, 2, 2, o).transpose(0, 1, 3, 2, 4, 5)
+  return y.reshape(n, 2 * h, 2 * w, o)
 
 
 class BatchNorm(nn.Module):
@@ -240,10 +286,56 @@ class Conv1x1(nn.Module):
     return Conv2d(self.features, 1, dtype=self.dtype, name="conv")(x)
 
 
+_POOL_PAD = ((0, 0), (1, 1), (1, 1), (0, 0))
+
+
+def _max_pool_3x3_s2(x: Array) -> Array:
+  return lax.reduce_window(x, -jnp.inf, lax.max, (1, 3, 3, 1), (1, 2, 2, 1), _POOL_PAD)
+
+
+@jax.custom_vjp
 def max_pool_3x3_s2(x: Array) -> Array:
-  """``nn.MaxPool2d(3, stride=2, padding=1)``: the padding is −inf."""
-  return lax.reduce_window(x, -jnp.inf, lax.max, (1, 3, 3, 1), (1, 2, 2, 1),
-                           ((0, 0), (1, 1), (1, 1), (0, 0)))
+  """``nn.MaxPool2d(3, stride=2, padding=1)`` on ``[N, H, W, C]``: the padding is −inf.
+
+  The gradient is PyTorch's: each output's gradient goes to the *first*
+  maximum of its window in row-major order, and an input shared by several
+  windows sums their gradients in output order, so values and gradients are
+  bit-identical to ``max_pool2d``. (Written out because JAX's generic rule
+  for ``reduce_window`` max is 2.5–3× slower on the CPU.)
+  """
+  return _max_pool_3x3_s2(x)
+
+
+def _max_pool_fwd(x):
+  y = _max_pool_3x3_s2(x)
+  return y, (x, y)
+
+
+def _max_pool_bwd(res, g):
+  x, y = res
+  n, h, w, c = x.shape
+  _, ho, wo, _ = y.shape
+  xp = jnp.pad(x, _POOL_PAD, constant_values=-jnp.inf)
+  taken = jnp.zeros(y.shape, bool)
+  hits = []  # (dy, dx, first-maximum mask) in row-major tap order
+  for dy in range(3):
+    for dx in range(3):
+      tap = lax.slice(xp, (0, dy, dx, 0), (n, dy + 2 * ho - 1, dx + 2 * wo - 1, c), (1, 2, 2, 1))
+      hit = (tap == y) & ~taken
+      taken = taken | hit
+      hits.append((dy, dx, hit))
+  # Input (py, px) is tap (dy, dx) of output ((py + 1 − dy)/2, (px + 1 − dx)/2):
+  # the reversed tap order is PyTorch's output (row-major) accumulation order.
+  zero = jnp.zeros((), g.dtype)
+  gx = jnp.zeros(xp.shape, g.dtype)
+  for dy, dx, hit in reversed(hits):
+    gx = gx + lax.pad(jnp.where(hit, g, zero), zero,
+                      ((0, 0, 0), (dy, h + 2 - dy - (2 * ho - 1), 1),
+                       (dx, w + 2 - dx - (2 * wo - 1), 1), (0, 0, 0)))
+  return (gx[:, 1:-1, 1:-1],)
+
+
+max_pool_3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 
 def avg_pool_3x3_s2(x: Array) -> Array:

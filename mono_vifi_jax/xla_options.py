@@ -1,0 +1,65 @@
+"""``jit`` with the XLA compile options this project uses for its large programs.
+
+On the CPU, XLA (jaxlib 0.10) hands convolutions to YNNPACK fusions by
+default; for the convolutions here (3×3, VALID on pre-padded inputs, and their
+gradients) that path is 2–9× slower than XLA's Eigen kernels, and the whole
+Mono-ViFI step 1.25× slower (measured on a 2-core x86 CPU, 64×192, batch 4).
+``jit`` below therefore compiles with ``xla_cpu_experimental_ynn_fusion_type``
+set to empty (no YNNPACK fusions) when the backend is the CPU and this jaxlib
+knows the option; GPU and TPU compiles are unchanged. The option changes which
+kernels run, not what is computed (results agree to float32 rounding).
+
+Set ``MONO_VIFI_XLA_DEFAULTS=0`` to compile with XLA's defaults instead.
+"""
+
+import functools
+import os
+from typing import Any, Callable, Dict, Optional
+
+import jax
+import jax.numpy as jnp
+
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.lru_cache(maxsize=None)
+def compiler_options() -> Optional[Dict[str, str]]:
+  """The options for the default backend (probed once per process), or None."""
+  if os.environ.get("MONO_VIFI_XLA_DEFAULTS", "1") == "0" or jax.default_backend() != "cpu":
+    return None
+  try:  # an option this jaxlib does not know is an error at compile time
+    jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS)(jnp.zeros((), jnp.float32))
+  except Exception:  # pylint: disable=broad-except
+    return None
+  return dict(CPU_OPTIONS)
+
+
+class _Jit:
+  """``jax.jit(fun, **kwargs)`` built at first use, so that importing a module
+  that defines one does not initialise the backend (``jax.distributed``
+  must be initialised first)."""
+
+  def __init__(self, fun: Callable, kwargs: Dict[str, Any]):
+    functools.update_wrapper(self, fun)
+    self._fun, self._kwargs, self._jitted = fun, kwargs, None
+
+  def _get(self):
+    if self._jitted is None:
+      self._jitted = jax.jit(self._fun, compiler_options=compiler_options(), **self._kwargs)
+    return self._jitted
+
+  def __call__(self, *args, **kwargs):
+    return self._get()(*args, **kwargs)
+
+  def lower(self, *args, **kwargs):
+    return self._get().lower(*args, **kwargs)
+
+  def eval_shape(self, *args, **kwargs):
+    return self._get().eval_shape(*args, **kwargs)
+
+
+def jit(fun: Optional[Callable] = None, **kwargs):
+  """``jax.jit`` plus ``compiler_options()``; usable as ``@jit`` or ``@jit(static_argnames=...)``."""
+  if fun is None:
+    return functools.partial(jit, **kwargs)
+  return _Jit(fun, kwargs)
