@@ -1,6 +1,6 @@
 """Benchmarks the fused Mono-ViFI train step (a benchmark, not a test).
 
-  python experiments/benchmark.py --config configs/resnet18_kitti_mr.py \
+  python experiments/benchmark.py --config configs/depth.py:ResNet18_KITTI_MR \
       --config.height=96 --config.width=320 --config.batch_size=2 --steps 5 --output bench.json
 
 Feeds a fixed random batch (no input pipeline, so this measures the device
@@ -23,7 +23,7 @@ from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file(
-    "config", os.path.join(_ROOT, "configs", "resnet18_kitti_mr.py"), "Run configuration.",
+    "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR", "Run configuration.",
     lock_config=True)
 _STEPS = flags.DEFINE_integer("steps", 5, "Timed steps after the compiled first one.")
 _OUTPUT = flags.DEFINE_string("output", "", "Write the results here as JSON.")

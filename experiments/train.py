@@ -1,7 +1,7 @@
 """Trains Mono-ViFI. With no arguments: the built-in synthetic demo (no download).
 
   python experiments/train.py                                    # the demo, in runs/demo
-  python experiments/train.py --config configs/resnet18_kitti_mr.py \
+  python experiments/train.py --config configs/depth.py:ResNet18_KITTI_MR \
       --config.dataset.store_dir=... --config.vfi_weights=... --workdir runs/r18_mr
 
 Any config field can be overridden with ``--config.<field>=<value>``. Running

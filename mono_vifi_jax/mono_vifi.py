@@ -30,13 +30,12 @@ from typing import Any, Dict, Mapping, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from mono_vifi_jax import affine, geometry, losses
-from mono_vifi_jax.models.depth_decoder import DepthDecoder
-from mono_vifi_jax.models.fusion import FusionModule
+from mono_vifi_jax import affine, geometry, losses, xla_options
+from mono_vifi_jax.models import backbones
 from mono_vifi_jax.models.ifrnet import IFRNet
 from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
-from mono_vifi_jax.models.resnet import ResNetEncoder
 
 Array = jax.Array
 Batch = Mapping[str, Array]
@@ -49,7 +48,13 @@ EMBT = 0.5  # time of the interpolated frame between its two neighbours
 
 @dataclasses.dataclass(frozen=True)
 class Networks:
-  """The Flax modules of Mono-ViFI (stateless; variables live in the train state)."""
+  """The Flax modules of Mono-ViFI (stateless; variables live in the train state).
+
+  ``backbone`` (``models.backbones.Backbone``) says how the depth encoder is
+  trained: whether its training-mode calls draw ``"dropout"`` keys (Lite-Mono's
+  drop path), which of its parameters the forward pass never reads
+  (``trainable_mask``), and the official decoder initialisation.
+  """
   encoder: Any
   depth: Any
   depth_mf: Any
@@ -57,28 +62,54 @@ class Networks:
   pose_encoder: Any
   pose: Any
   vfi: Any
+  backbone: backbones.Backbone = backbones.BACKBONES["resnet18"]
+
+  @classmethod
+  def build(cls, backbone: str = "resnet18", *, height: int, width: int,
+            vfi_size: str = "large", dtype=None, use_pi: bool = False) -> "Networks":
+    """The networks for one backbone (``resnet18``, ``litemono``, ``dhrnet``) and training size.
+
+    Only Lite-Mono depends on the size (its dilation schedule); the pose
+    network is the two-frame ResNet18 for every backbone, as officially.
+    """
+    b = backbones.get_backbone(backbone)
+    return cls(encoder=b.encoder(height, width, dtype=dtype), depth=b.decoder(dtype=dtype),
+               depth_mf=b.decoder(dtype=dtype), fusion_module=b.fusion(use_pi=use_pi),
+               pose_encoder=PoseEncoder(18, dtype=dtype), pose=PoseDecoder(dtype=dtype),
+               vfi=IFRNet(vfi_size), backbone=b)
 
   @classmethod
   def resnet18(cls, vfi_size: str = "large", dtype=None, use_pi: bool = False) -> "Networks":
-    return cls(encoder=ResNetEncoder(18, dtype=dtype), depth=DepthDecoder(dtype=dtype),
-               depth_mf=DepthDecoder(dtype=dtype), fusion_module=FusionModule(use_pi=use_pi),
-               pose_encoder=PoseEncoder(18, dtype=dtype), pose=PoseDecoder(dtype=dtype),
-               vfi=IFRNet(vfi_size))
+    """The ResNet18 networks (any size that is a multiple of 32)."""
+    return cls.build("resnet18", height=32, width=32, vfi_size=vfi_size, dtype=dtype,
+                     use_pi=use_pi)
 
   def init(self, rng: Array, height: int, width: int) -> Dict[str, Dict[str, Any]]:
     """Fresh variables ``{name: {"params": ..., ["batch_stats": ...]}}`` (VFI included).
 
-    Jitted: initialising op by op is slow on the CPU.
+    Jitted, and drawn from an ``"rbg"`` key made from ``rng``'s bits: XLA's CPU
+    compiler needs minutes for the hundreds of threefry draws of these
+    networks, seconds for rbg. rbg streams are deterministic on one backend
+    but may differ between CPU, GPU and TPU, so a fresh init is reproducible
+    on the same kind of machine (pre-trained weights do not depend on it).
     """
-    return jax.jit(self._init, static_argnums=(1, 2))(rng, height, width)
+    bits = np.asarray(jax.random.key_data(rng), np.uint32).reshape(-1)[-2:]
+    key = jax.random.wrap_key_data(np.concatenate([bits, bits ^ np.uint32(0x9E3779B9)]),
+                                   impl="rbg")
+    return xla_options.jit(self._init, static_argnums=(1, 2))(key, height, width)
 
   def _init(self, rng: Array, height: int, width: int) -> Dict[str, Dict[str, Any]]:
-    keys = dict(zip(TRAINED + ("vfi",), jax.random.split(rng, len(TRAINED) + 1)))
+    keys = dict(zip(TRAINED + ("vfi", "decoder_init"), jax.random.split(rng, len(TRAINED) + 2)))
     img = jnp.zeros((1, height, width, 3), jnp.float32)
     out = {"encoder": self.encoder.init(keys["encoder"], img, train=False)}
     feats = self.encoder.apply(out["encoder"], img, train=False)
     out["depth"] = self.depth.init(keys["depth"], feats)
     out["depth_mf"] = self.depth_mf.init(keys["depth_mf"], feats)
+    if self.backbone.decoder_param_init is not None:
+      k_sf, k_mf = jax.random.split(keys["decoder_init"])
+      out["depth"] = {"params": self.backbone.decoder_param_init(out["depth"]["params"], k_sf)}
+      out["depth_mf"] = {"params": self.backbone.decoder_param_init(out["depth_mf"]["params"],
+                                                                    k_mf)}
     flow = jnp.zeros((1, height, width, 2))
     out["fusion_module"] = self.fusion_module.init(keys["fusion_module"], feats, feats, feats,
                                                    flow, flow, jnp.zeros((1, height, width, 1)))
@@ -99,9 +130,10 @@ def intrinsics_4x4(k3: Array) -> Tuple[Array, Array]:
 
 
 BN_MOMENTUM = 0.1  # PyTorch's default, used by every BatchNorm here.
+DROPOUT_STREAM = 1  # drop-path keys come from fold_in(step rng, DROPOUT_STREAM)
 
 
-def _stacked_calls(module, variables, xs, *, train: bool):
+def _stacked_calls(module, variables, xs, *, train: bool, rngs=None):
   """Runs ``module`` on K separate batches ``xs [K, B, ...]`` as K separate calls.
 
   ``jax.vmap`` over the call axis keeps one copy of the network in the XLA
@@ -111,21 +143,30 @@ def _stacked_calls(module, variables, xs, *, train: bool):
   ``r_k = (1 − m)·r_{k−1} + m·s_k``. Each call is given zero running statistics,
   so the update it returns is exactly the ``m·s_k`` term of that recursion.
 
+  Args:
+    rngs: optional ``[K]`` keys, one ``"dropout"`` stream per call (drop path).
+
   Returns:
     (outputs with a leading K axis, new batch_stats or None when not training).
   """
   params = variables["params"]
   stats = variables.get("batch_stats")  # None for networks without BatchNorm
+  if rngs is None:
+    rngs = jnp.zeros((xs.shape[0],), jnp.uint32)  # unused placeholder
+    with_rng = lambda key: {}
+  else:
+    with_rng = lambda key: {"rngs": {"dropout": key}}
   if stats is None or not train:
-    return jax.vmap(lambda x: module.apply(variables, x, train=train))(xs), stats
+    return jax.vmap(lambda x, key: module.apply(variables, x, train=train, **with_rng(key)))(
+        xs, rngs), stats
   zeros = jax.tree_util.tree_map(jnp.zeros_like, stats)
 
-  def one(x):
+  def one(x, key):
     out, upd = module.apply({"params": params, "batch_stats": zeros}, x, train=True,
-                            mutable=["batch_stats"])
+                            mutable=["batch_stats"], **with_rng(key))
     return out, upd["batch_stats"]
 
-  outs, terms = jax.vmap(one)(xs)
+  outs, terms = jax.vmap(one)(xs, rngs)
   new = stats
   for k in range(xs.shape[0]):
     new = jax.tree_util.tree_map(lambda r, t: (1.0 - BN_MOMENTUM) * r + t[k], new, terms)
@@ -159,7 +200,9 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     batch_stats: ``{"encoder": ..., "pose_encoder": ...}`` running statistics.
     vfi_variables: the frozen IFRNet's variables (no gradient flows into them).
     batch: the flat batch described in the module docstring.
-    rng: PRNG key for the auto-mask tie-break noise (one sub-key per loss).
+    rng: PRNG key for the auto-mask tie-break noise (``split(rng, 9)``, one
+      per loss) and, for a backbone with drop path, the encoder calls
+      (``split(fold_in(rng, DROPOUT_STREAM), 8)``).
     nets: the modules.
     lamda: weight of the depth-consistency losses (0.2 in every config).
     use_affine: include the affine branch (on in every official config).
@@ -205,9 +248,12 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     angle, box, ratio = batch["angle"], batch["box"], batch["ratio"]
     enc_inputs += [batch["frame_affine_aug"].astype(jnp.float32),
                    affine.affine_image(n_t, angle, box), affine.affine_image(p_t, angle, box)]
+  #    Drop path (Lite-Mono) draws an independent mask in every call.
+  enc_rngs = (jax.random.split(jax.random.fold_in(rng, DROPOUT_STREAM), len(enc_inputs))
+              if train and nets.backbone.uses_dropout_rng else None)
   feats, enc_stats = _stacked_calls(
       nets.encoder, {"params": params["encoder"], "batch_stats": batch_stats["encoder"]},
-      jnp.stack(enc_inputs), train=train)
+      jnp.stack(enc_inputs), train=train, rngs=enc_rngs)
 
   # 4. Single-frame (and affine-view) disparities from the one depth decoder.
   sf_calls = [0, 1, 2] + ([5, 6, 7] if use_affine else [])

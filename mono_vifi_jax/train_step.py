@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mono_vifi_jax import mono_vifi
+from mono_vifi_jax import mono_vifi, xla_options
 
 Array = jax.Array
 PyTree = Any
@@ -134,9 +134,14 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   upd_rest, opt_rest = tx.update(g_rest, opt_rest, p_rest)
   new_rest = optax.apply_updates(p_rest, upd_rest)
   opt_enc = _set_lr(state.opt_state["encoder"], lr)
+  # Parameters the encoder's forward never reads (Lite-Mono's unused norms) have
+  # no gradient in PyTorch, so AdamW skips them: no update, no weight decay.
+  trainable = nets.backbone.trainable_mask(p_enc)
   new_enc = p_enc
   for _ in range(copies):
     upd_enc, opt_enc = tx.update(g_enc, opt_enc, new_enc)
+    upd_enc = jax.tree_util.tree_map(lambda u, keep: u if keep else jnp.zeros_like(u),
+                                     upd_enc, trainable)
     new_enc = optax.apply_updates(new_enc, upd_enc)
 
   new_params = dict(new_rest, encoder=new_enc)
@@ -193,8 +198,8 @@ def jit_train_step(mesh: Optional[jax.sharding.Mesh] = None, **kwargs):
   """
   fn = functools.partial(train_step, **kwargs)
   if mesh is None:
-    return jax.jit(fn, donate_argnums=(0,))
+    return xla_options.jit(fn, donate_argnums=(0,))
   replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-  return jax.jit(fn, in_shardings=(replicated, sharded), out_shardings=(replicated, replicated),
-                 donate_argnums=(0,))
+  return xla_options.jit(fn, in_shardings=(replicated, sharded),
+                         out_shardings=(replicated, replicated), donate_argnums=(0,))

@@ -91,10 +91,13 @@ def initial_variables(config: ml_collections.ConfigDict, nets: mono_vifi.Network
 
 
 def build_networks(config: ml_collections.ConfigDict) -> mono_vifi.Networks:
-  if config.backbone != "resnet18":
-    raise ValueError(f"backbone {config.backbone!r} is not available in the trainer yet")
-  dtype = {"float32": None, "bfloat16": jnp.bfloat16}[config.dtype]
-  return mono_vifi.Networks.resnet18(config.vfi_size, dtype=dtype, use_pi=config.use_pi)
+  """The networks of ``config.backbone`` at ``config.height × config.width``."""
+  dtypes = {"float32": None, "bfloat16": jnp.bfloat16}
+  if config.dtype not in dtypes:
+    raise ValueError(f"config.dtype must be one of {sorted(dtypes)}, got {config.dtype!r}")
+  return mono_vifi.Networks.build(config.backbone, height=config.height, width=config.width,
+                                  vfi_size=config.vfi_size, dtype=dtypes[config.dtype],
+                                  use_pi=config.use_pi)
 
 
 # ---------------------------------------------------------------------------

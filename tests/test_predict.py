@@ -190,8 +190,11 @@ def test_wrong_architecture_is_one_clear_message(tmp_path, variables):
   # convert writes backbone None for VFI-only dirs and "resnet18" for depth.
   meta = {"height": H, "width": W, "backbone": None}
   assert Predictor(variables, model="single", metadata=meta).height == H
-  with pytest.raises(CheckpointError, match="backbone 'litemono' is not supported"):
-    Predictor(variables, model="single", metadata={**meta, "backbone": "LiteMono"})
+  with pytest.raises(CheckpointError, match="unknown backbone 'vgg'"):
+    Predictor(variables, model="single", metadata={**meta, "backbone": "vgg"})
+  # ResNet18 weights under another backbone's name do not fit it: each array is named.
+  with pytest.raises(CheckpointError, match="network 'encoder' does not fit Mono-ViFI dhrnet"):
+    Predictor(variables, model="single", metadata={**meta, "backbone": "DHRNet"})
   state = predictor_lib.variables_from_state(
       {k: variables[k]["params"] for k in ("encoder", "depth")},
       {"encoder": variables["encoder"]["batch_stats"]}, variables["vfi"])

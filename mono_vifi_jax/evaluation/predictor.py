@@ -1,6 +1,7 @@
 """Jitted single- and multi-frame depth prediction from converted or trained weights.
 
-``Predictor`` wraps the networks of ``mono_vifi.Networks.resnet18`` at one fixed
+``Predictor`` wraps the networks of ``mono_vifi.Networks`` (any backbone:
+``resnet18``, ``litemono``, ``dhrnet``, from the weights' metadata) at one fixed
 network size ``h × w``:
 
 * single-frame: ``depth(encoder(c0))`` (``evaluate_depth.py``, ``test_simple.py``);
@@ -41,14 +42,15 @@ import numpy as np
 from flax import traverse_util
 from PIL import Image
 
-from mono_vifi_jax import pretrained_io
+from mono_vifi_jax import pretrained_io, xla_options
 from mono_vifi_jax.evaluation import protocols
 from mono_vifi_jax.mono_vifi import EMBT, Networks
+from mono_vifi_jax.models import backbones as backbones_lib
 from mono_vifi_jax.models import ifrnet
 
 MODELS = ("single", "multi", "both")
 RESIZE_METHODS = {"lanczos": Image.LANCZOS, "bilinear": Image.BILINEAR}
-SUPPORTED_BACKBONES = ("resnet18",)
+SUPPORTED_BACKBONES = tuple(backbones_lib.BACKBONES)
 VFI_SIZES = ("large", "small")
 OUTPUTS = {"single": ("disp",), "multi": ("disp_mf",), "both": ("disp", "disp_mf")}
 SINGLE_NETWORKS = ("encoder", "depth")
@@ -56,7 +58,6 @@ MULTI_NETWORKS = ("encoder", "fusion_module", "depth_mf", "vfi")
 # Network sizes must be multiples of this (five stride-2 stages; IFRNet's
 # half-width internal size must be a multiple of 16).
 SIZE_MULTIPLE = 32
-_TEMPLATE_SIZE = 64  # any multiple of 32: parameter shapes do not depend on it
 
 PathLike = Union[str, os.PathLike]
 
@@ -73,23 +74,30 @@ def needed_networks(model: str) -> Tuple[str, ...]:
   return tuple(dict.fromkeys(names))
 
 
-def network_templates(nets: Networks, names: Sequence[str]) -> Dict[str, Any]:
-  """Parameter shapes (``jax.ShapeDtypeStruct`` trees) of the named networks, no compute."""
-  out = dict(_depth_templates(nets))
+def network_templates(nets: Networks, names: Sequence[str],
+                      size: Optional[Tuple[int, int]] = None) -> Dict[str, Any]:
+  """Parameter shapes (``jax.ShapeDtypeStruct`` trees) of the named networks, no compute.
+
+  ``size`` is a network size the encoder accepts (default: the backbone's
+  first supported size, or 64×64); parameter shapes do not depend on it.
+  """
+  out = dict(_depth_templates(nets, tuple(size or nets.backbone.template_size())))
   if "vfi" in names:
     out["vfi"] = _vfi_template(nets.vfi.size)
   return {n: out[n] for n in names}
 
 
 @functools.lru_cache(maxsize=4)
-def _depth_templates(nets: Networks) -> Dict[str, Any]:
+def _depth_templates(nets: Networks, size: Tuple[int, int]) -> Dict[str, Any]:
   # Tracing the networks takes seconds; the shapes depend on the modules only.
+  h, w = size
+
   def init(key):
-    img = jnp.zeros((1, _TEMPLATE_SIZE, _TEMPLATE_SIZE, 3), jnp.float32)
+    img = jnp.zeros((1, h, w, 3), jnp.float32)
     enc = nets.encoder.init(key, img, train=False)
     feats = nets.encoder.apply(enc, img, train=False)
-    flow = jnp.zeros((1, _TEMPLATE_SIZE, _TEMPLATE_SIZE, 2), jnp.float32)
-    mask = jnp.zeros((1, _TEMPLATE_SIZE, _TEMPLATE_SIZE, 1), jnp.float32)
+    flow = jnp.zeros((1, h, w, 2), jnp.float32)
+    mask = jnp.zeros((1, h, w, 1), jnp.float32)
     return {"encoder": enc, "encoder_mf": enc, "depth": nets.depth.init(key, feats),
             "depth_mf": nets.depth_mf.init(key, feats),
             "fusion_module": nets.fusion_module.init(key, feats, feats, feats, flow, flow, mask)}
@@ -150,7 +158,7 @@ def variables_from_state(params: Mapping[str, Any], batch_stats: Mapping[str, An
   return out
 
 
-@functools.partial(jax.jit, static_argnames=("nets", "single", "multi", "post_process"))
+@xla_options.jit(static_argnames=("nets", "single", "multi", "post_process"))
 def forward(variables: Mapping[str, Any], frames: jax.Array, *, nets: Networks, single: bool,
             multi: bool, post_process: bool = False) -> Dict[str, jax.Array]:
   """Sigmoid disparities of a batch of frame triplets.
@@ -229,7 +237,7 @@ def to_size(disp: np.ndarray, size: Sequence[int]) -> np.ndarray:
 
 
 class Predictor:
-  """Depth prediction with Mono-ViFI (ResNet18) at a fixed network size.
+  """Depth prediction with Mono-ViFI (any backbone) at a fixed network size.
 
   Attributes:
     height, width: network input size.
@@ -274,10 +282,10 @@ class Predictor:
     if resize not in RESIZE_METHODS:
       raise ValueError(f"resize must be one of {sorted(RESIZE_METHODS)}, got {resize!r}")
     self.batch_size, self.post_process, self.resize = int(batch_size), bool(post_process), resize
-    backbone = str(self.metadata.get("backbone") or "resnet18").lower()
-    if backbone not in SUPPORTED_BACKBONES:
-      raise CheckpointError(f"{self.source}: backbone {backbone!r} is not supported here "
-                            f"(only {SUPPORTED_BACKBONES})")
+    try:
+      self.backbone = backbones_lib.get_backbone(str(self.metadata.get("backbone") or "resnet18"))
+    except ValueError as e:
+      raise CheckpointError(f"{self.source}: {e}") from None
     self.height, self.width = self._size(height, width)
 
     vfi_source = self.source
@@ -307,13 +315,14 @@ class Predictor:
       if vfi_size not in VFI_SIZES:
         raise ValueError(f"vfi_size must be one of {VFI_SIZES}, got {vfi_size!r}")
       self.vfi_size = vfi_size
-    self.nets = Networks.resnet18(self.vfi_size or "small")
+    self.nets = Networks.build(self.backbone.name, height=self.height, width=self.width,
+                               vfi_size=self.vfi_size or "small")
     if "encoder_mf" in networks and "vfi" in names:
       names = names + ("encoder_mf",)
-    templates = network_templates(self.nets, names)
+    templates = network_templates(self.nets, names, (self.height, self.width))
     for name in names:
       src = vfi_source if name == "vfi" else self.source
-      arch = (f"IFRNet-{self.vfi_size}" if name == "vfi" else "Mono-ViFI ResNet18")
+      arch = (f"IFRNet-{self.vfi_size}" if name == "vfi" else f"Mono-ViFI {self.backbone.name}")
       check_network(networks.get(name), templates[name], name, src, arch)
     self.variables = jax.device_put({n: dict(networks[n]) for n in names})
 
@@ -326,6 +335,7 @@ class Predictor:
     h, w = int(h), int(w)
     if h <= 0 or w <= 0 or h % SIZE_MULTIPLE or w % SIZE_MULTIPLE:
       raise ValueError(f"network size {h}x{w} must be positive multiples of {SIZE_MULTIPLE}")
+    self.backbone.check_size(h, w)  # Lite-Mono: only its training sizes
     return h, w
 
   @property
