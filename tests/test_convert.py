@@ -1,13 +1,14 @@
 """The converter CLI on checkpoints built here in the official container layouts.
 
-Depth encoder, depth decoder and pose networks come from small PyTorch modules
-written below with the official attribute names (torchvision's ResNet inside an
-``encoder`` attribute, monodepth2's ``decoder`` ModuleList, the pose
-``net`` ModuleList), so their state dicts have the checkpoint key layout and
-their outputs are an independent reference. The fusion module and IFRNet come
-from random Flax variables of the right shapes, exported with
-``weights.flax_to_torch``. Everything is saved with ``torch.save`` to
-``tmp_path`` and converted by calling ``convert.main`` in-process.
+Depth encoder, depth decoder and pose networks come from the small PyTorch
+modules of torch_modules.py, which have the official attribute names
+(torchvision's ResNet inside an ``encoder`` attribute, monodepth2's
+``decoder`` ModuleList, the pose ``net`` ModuleList), so their state dicts
+have the checkpoint key layout and their outputs are an independent reference.
+The fusion module and IFRNet come from random Flax variables of the right
+shapes, exported with ``weights.flax_to_torch``. Everything is saved with
+``torch.save`` to ``tmp_path`` and converted by calling ``convert.main``
+in-process.
 """
 
 import copy
@@ -16,7 +17,8 @@ import os
 import jax
 import numpy as np
 import pytest
-from torch_ref import F, max_rel_err, to_nchw, to_nhwc, torch
+from torch_modules import TDepthDecoder, TPoseDecoder, TResNet18, TResNetEncoder, random_batchnorm
+from torch_ref import max_rel_err, to_nchw, to_nhwc, torch
 
 from mono_vifi_jax import convert, pretrained_io, weights
 from mono_vifi_jax.models import ifrnet
@@ -25,136 +27,10 @@ from mono_vifi_jax.models.fusion import FusionModule
 from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
 from mono_vifi_jax.models.resnet import ResNetEncoder
 
-tnn = torch.nn
 B, H, W = 2, 64, 96
 TOL = 1e-5
 
-# ----------------------------------------------------------------------------- torch modules
-
-
-class TBlock(tnn.Module):
-  """torchvision's BasicBlock, by its attribute names."""
-
-  def __init__(self, cin, cout, stride):
-    super().__init__()
-    self.conv1 = tnn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-    self.bn1 = tnn.BatchNorm2d(cout)
-    self.conv2 = tnn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-    self.bn2 = tnn.BatchNorm2d(cout)
-    self.downsample = None
-    if stride != 1 or cin != cout:
-      self.downsample = tnn.Sequential(tnn.Conv2d(cin, cout, 1, stride, bias=False),
-                                       tnn.BatchNorm2d(cout))
-
-  def forward(self, x):
-    y = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
-    return F.relu(y + (x if self.downsample is None else self.downsample(x)))
-
-
-class TResNet18(tnn.Module):
-  """torchvision's resnet18 layout (``conv1``, ``bn1``, ``layer1..4``, ``fc``)."""
-
-  def __init__(self, in_ch=3):
-    super().__init__()
-    self.conv1 = tnn.Conv2d(in_ch, 64, 7, 2, 3, bias=False)
-    self.bn1 = tnn.BatchNorm2d(64)
-    chans = [64, 64, 128, 256, 512]
-    for s in range(4):
-      stride = 1 if s == 0 else 2
-      setattr(self, f"layer{s + 1}", tnn.Sequential(TBlock(chans[s], chans[s + 1], stride),
-                                                    TBlock(chans[s + 1], chans[s + 1], 1)))
-    self.fc = tnn.Linear(512, 1000)
-
-  def features(self, x):
-    x = F.relu(self.bn1(self.conv1(x)))
-    out = [x]
-    x = F.max_pool2d(x, 3, 2, 1)
-    for s in range(4):
-      x = getattr(self, f"layer{s + 1}")(x)
-      out.append(x)
-    return out
-
-
-class TEncoder(tnn.Module):
-  """Mono-ViFI's ResNet depth/pose encoder: the ResNet sits in ``encoder``."""
-
-  def __init__(self, num_input_images=1):
-    super().__init__()
-    self.encoder = TResNet18(3 * num_input_images)
-
-  def forward(self, x):
-    return self.encoder.features((x - 0.45) / 0.225)
-
-
-class TConv3x3(tnn.Module):
-  def __init__(self, cin, cout):
-    super().__init__()
-    self.pad = tnn.ReflectionPad2d(1)
-    self.conv = tnn.Conv2d(cin, cout, 3)
-
-  def forward(self, x):
-    return self.conv(self.pad(x))
-
-
-class TConvBlock(tnn.Module):
-  def __init__(self, cin, cout):
-    super().__init__()
-    self.conv = TConv3x3(cin, cout)
-    self.nonlin = tnn.ELU()
-
-  def forward(self, x):
-    return self.nonlin(self.conv(x))
-
-
-class TDepthDecoder(tnn.Module):
-  """monodepth2's one-scale decoder: ``decoder.0..9`` ConvBlocks, ``decoder.10`` the disp conv."""
-
-  def __init__(self):
-    super().__init__()
-    enc, dec = [64, 64, 128, 256, 512], [16, 32, 64, 128, 256]
-    blocks = []
-    for i in range(4, -1, -1):
-      blocks.append(TConvBlock(enc[-1] if i == 4 else dec[i + 1], dec[i]))
-      blocks.append(TConvBlock(dec[i] + (enc[i - 1] if i > 0 else 0), dec[i]))
-    blocks.append(TConv3x3(dec[0], 1))
-    self.decoder = tnn.ModuleList(blocks)
-
-  def forward(self, feats):
-    x = feats[-1]
-    for k, i in enumerate(range(4, -1, -1)):
-      x = F.interpolate(self.decoder[2 * k](x), scale_factor=2, mode="nearest")
-      if i > 0:
-        x = torch.cat([x, feats[i - 1]], 1)
-      x = self.decoder[2 * k + 1](x)
-    return torch.sigmoid(self.decoder[10](x))
-
-
-class TPoseDecoder(tnn.Module):
-  """monodepth2's PoseDecoder(num_input_features=1, num_frames_to_predict_for=2)."""
-
-  def __init__(self):
-    super().__init__()
-    self.net = tnn.ModuleList([tnn.Conv2d(512, 256, 1), tnn.Conv2d(256, 256, 3, 1, 1),
-                               tnn.Conv2d(256, 256, 3, 1, 1), tnn.Conv2d(256, 12, 1)])
-
-  def forward(self, feats):
-    x = feats[-1]
-    for conv in self.net[:3]:
-      x = F.relu(conv(x))
-    out = 0.01 * self.net[3](x).mean(3).mean(2).view(-1, 2, 1, 6)
-    return out[..., :3], out[..., 3:]
-
-
-def randomized(module, seed):
-  """A module with random weights and random BatchNorm statistics, in eval mode."""
-  torch.manual_seed(seed)
-  for m in module.modules():
-    if isinstance(m, tnn.BatchNorm2d):
-      m.weight.data.uniform_(0.5, 1.5)
-      m.bias.data.normal_(0.0, 0.1)
-      m.running_mean.normal_(0.0, 0.1)
-      m.running_var.uniform_(0.5, 1.5)
-  return module.eval()
+# ----------------------------------------------------------------------------- helpers
 
 
 def random_flax_state_dict(template, seed):
@@ -190,11 +66,11 @@ def nets():
   """The torch modules and random Flax-side variables of one depth checkpoint."""
   fusion_vars, fusion_sd = random_flax_state_dict(convert.resnet18_fusion_template(H, W), 1)
   return {
-      "encoder": randomized(TEncoder(1), 2),
-      "depth": randomized(TDepthDecoder(), 3),
-      "depth_mf": randomized(TDepthDecoder(), 4),
-      "pose_encoder": randomized(TEncoder(2), 5),
-      "pose": randomized(TPoseDecoder(), 6),
+      "encoder": random_batchnorm(TResNetEncoder(1), 2).eval(),
+      "depth": random_batchnorm(TDepthDecoder(), 3).eval(),
+      "depth_mf": random_batchnorm(TDepthDecoder(), 4).eval(),
+      "pose_encoder": random_batchnorm(TResNetEncoder(2), 5).eval(),
+      "pose": random_batchnorm(TPoseDecoder(), 6).eval(),
       "fusion_vars": fusion_vars,
       "fusion_sd": fusion_sd,
   }
@@ -442,7 +318,7 @@ def test_vfi_large_bare_data_parallel_state_dict(tmp_path, capsys):
 
 
 def test_imagenet_resnet18(tmp_path, capsys):
-  net = randomized(TResNet18(3), 9)
+  net = random_batchnorm(TResNet18(3), 9).eval()
   src = save(tmp_path, net.state_dict())
   rc, out, err = run_cli(capsys, src, "--kind", "imagenet", "--output", tmp_path / "out")
   assert rc == 0, err

@@ -12,12 +12,13 @@ import math
 import jax
 import numpy as np
 import pytest
-from torch_ref import F, max_rel_err, to_nchw, to_nhwc, torch
+from torch_modules import (TConvBlock1x1, assert_close, assert_state_dict_equal,
+                           random_biases_and_slopes, state_dict_np, t_bilinear, t_warp)
+from torch_ref import to_nchw, to_nhwc, torch
 
 from mono_vifi_jax import weights
 from mono_vifi_jax.models import fusion
 
-TOL = 1e-5
 LITEMONO_NUM_CH_ENC = (48, 80, 128)
 
 
@@ -35,38 +36,6 @@ def t_embed(x, num_freqs=10, use_pi=False):
   for f in freqs:
     parts += [torch.sin(x * f), torch.cos(x * f)]
   return torch.cat(parts, 1)
-
-
-def t_warp(img, flow):
-  b, _, h, w = flow.shape
-  gx = torch.linspace(-1.0, 1.0, w).view(1, 1, w).expand(b, h, w)
-  gy = torch.linspace(-1.0, 1.0, h).view(1, h, 1).expand(b, h, w)
-  grid = torch.stack([gx + flow[:, 0] / ((w - 1.0) / 2.0), gy + flow[:, 1] / ((h - 1.0) / 2.0)], -1)
-  return F.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=True)
-
-
-def t_bilinear(x, size=None, scale_factor=None):
-  return F.interpolate(x, size=size, scale_factor=scale_factor, mode="bilinear", align_corners=False)
-
-
-class TConv1x1(tnn.Module):
-
-  def __init__(self, cin, cout):
-    super().__init__()
-    self.conv = tnn.Conv2d(cin, cout, 1)
-
-  def forward(self, x):
-    return self.conv(x)
-
-
-class TConvBlock1x1(tnn.Module):
-
-  def __init__(self, cin, cout):
-    super().__init__()
-    self.conv = TConv1x1(cin, cout)
-
-  def forward(self, x):
-    return F.elu(self.conv(x))
 
 
 class TFusion(tnn.Module):
@@ -111,15 +80,6 @@ class TFusion(tnn.Module):
 # ----------------------------------------------------------------------------- helpers
 
 
-def assert_close(name, got, want, tol=TOL):
-  got, want = np.asarray(got), np.asarray(want)
-  assert got.shape == want.shape, (name, got.shape, want.shape)
-  err = float(np.max(np.abs(got - want)))
-  rel = max_rel_err(got, want)
-  print(f"{name}: max abs {err:.3e}, rel {rel:.3e}")
-  assert rel <= tol, f"{name}: max abs error {err:.3e}, relative {rel:.3e} > {tol}"
-
-
 def smooth_field(rng, batch, ch, h, w, amplitude):
   """A smooth random ``[B, h, w, ch]`` field (bilinear ×8 upsampling of a coarse one)."""
   coarse = torch.from_numpy(rng.uniform(-1, 1, (batch, ch, h // 8 + 1, w // 8 + 1)).astype(np.float32))
@@ -138,15 +98,6 @@ def inputs(num_ch_enc, first_level_scale, batch, h, w, seed):
   return feats, flow_prev, flow_next, mask
 
 
-def randomised(model, seed):
-  g = torch.Generator().manual_seed(seed)
-  with torch.no_grad():
-    for name, p in model.named_parameters():
-      if name.endswith("bias"):
-        p.copy_((torch.rand(p.shape, generator=g) - 0.5) * 0.2)
-  return model.eval()
-
-
 @functools.lru_cache(maxsize=None)
 def jitted(module):
   return jax.jit(module.apply)
@@ -154,9 +105,9 @@ def jitted(module):
 
 def check_against_torch(module, batch, h, w, seed):
   torch.manual_seed(seed)
-  t_model = randomised(TFusion(module.num_ch_enc, module.first_level_scale, module.num_freqs,
-                               module.use_pi), seed)
-  sd = {k: v.detach().numpy() for k, v in t_model.state_dict().items()}
+  t_model = random_biases_and_slopes(
+      TFusion(module.num_ch_enc, module.first_level_scale, module.num_freqs, module.use_pi), seed)
+  sd = state_dict_np(t_model)
   (fp, fc, fn), flow_prev, flow_next, mask = inputs(module.num_ch_enc, module.first_level_scale,
                                                     batch, h, w, seed)
   template = jax.eval_shape(module.init, jax.random.PRNGKey(0), fp, fc, fn, flow_prev, flow_next, mask)
@@ -182,9 +133,7 @@ def test_resnet_layout_matches_torch():
   assert sd["fusion_conv.0.conv.conv.weight"].shape == (512, 2 * (512 + 42), 1, 1)
   assert sd["fusion_conv.4.conv.conv.weight"].shape == (64, 2 * (64 + 42), 1, 1)
   back = weights.flax_to_torch(variables)
-  assert set(back) == set(sd)
-  for k, v in sd.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  assert_state_dict_equal(back, sd)
 
 
 def test_litemono_layout_first_level_at_quarter_resolution():

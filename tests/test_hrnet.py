@@ -4,8 +4,10 @@ The references are built from torch.nn primitives with the official module
 tree: an ``encoder`` attribute holding HRNet's ``conv1``/``bn1``/``layer1``/
 ``transition<k>`` (with ``None`` entries)/``stage<k>.<m>.branches``/
 ``fuse_layers``, and the decoder's flat ``decoder`` ModuleList in the order of
-the official ``convs`` OrderedDict. Errors are relative to the largest
-magnitude of the reference: max|jax − torch| / max|torch|.
+the official ``convs`` OrderedDict. The shared pieces (torchvision's
+BasicBlock, the decoder's ConvBlock / ConvBlock1x1 / Conv3x3) come from
+torch_modules.py. Errors are relative to the largest magnitude of the
+reference: max|jax − torch| / max|torch|.
 """
 
 import functools
@@ -14,9 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
-import torch.nn.functional as F
-from torch import nn as tnn
+from torch_modules import (TBasicBlock, TConv3x3, TConvBlock, TConvBlock1x1,
+                           assert_parameter_counts_match, assert_round_trip,
+                           assert_state_dict_equal, rand_features, rand_images, state_dict_np,
+                           without_bn_counters)
+from torch_ref import F, max_rel_err, to_nhwc, torch
 
 from mono_vifi_jax import weights
 from mono_vifi_jax.models import backbones, hrnet
@@ -27,6 +31,8 @@ CH = (64, 18, 36, 72, 144)
 BACKBONE = backbones.get_backbone("dhrnet")
 FEATURE_SHAPES = [(B, H // 2 ** (i + 1), W // 2 ** (i + 1), c) for i, c in enumerate(CH)]
 
+tnn = torch.nn
+
 
 # --- PyTorch reference: HRNet-W18 --------------------------------------------
 
@@ -34,18 +40,6 @@ FEATURE_SHAPES = [(B, H // 2 ** (i + 1), W // 2 ** (i + 1), c) for i, c in enume
 def conv_bn(cin, cout, k, stride, relu):
   layers = [tnn.Conv2d(cin, cout, k, stride, k // 2, bias=False), tnn.BatchNorm2d(cout)]
   return tnn.Sequential(*layers, *([tnn.ReLU()] if relu else []))
-
-
-class TBasic(tnn.Module):
-
-  def __init__(self, c):
-    super().__init__()
-    self.conv1, self.bn1 = tnn.Conv2d(c, c, 3, 1, 1, bias=False), tnn.BatchNorm2d(c)
-    self.conv2, self.bn2 = tnn.Conv2d(c, c, 3, 1, 1, bias=False), tnn.BatchNorm2d(c)
-
-  def forward(self, x):
-    y = F.relu(self.bn1(self.conv1(x)))
-    return F.relu(self.bn2(self.conv2(y)) + x)
 
 
 class TBottleneck(tnn.Module):
@@ -70,7 +64,8 @@ class TModule(tnn.Module):
 
   def __init__(self, chs):
     super().__init__()
-    self.branches = tnn.ModuleList([tnn.Sequential(*[TBasic(c) for _ in range(4)]) for c in chs])
+    self.branches = tnn.ModuleList([tnn.Sequential(*[TBasicBlock(c, c, 1) for _ in range(4)])
+                                    for c in chs])
     fuse = []
     for i, ci in enumerate(chs):
       row = []
@@ -147,32 +142,6 @@ class TEncoder(tnn.Module):
 # --- PyTorch reference: D-HRNet decoder ---------------------------------------
 
 
-class TConv3x3(tnn.Module):
-
-  def __init__(self, cin, cout):
-    super().__init__()
-    self.conv = tnn.Conv2d(cin, cout, 3)
-
-  def forward(self, x):
-    return self.conv(F.pad(x, (1, 1, 1, 1), mode="reflect"))
-
-
-class TBlock(tnn.Module):
-  """ConvBlock (3×3, reflect) or ConvBlock1x1, both + ELU; keys conv.conv.*."""
-
-  def __init__(self, cin, cout, k=3):
-    super().__init__()
-    if k == 3:
-      self.conv = TConv3x3(cin, cout)
-    else:
-      self.conv = tnn.Module()
-      self.conv.conv = tnn.Conv2d(cin, cout, 1)
-    self.k = k
-
-  def forward(self, x):
-    return F.elu(self.conv(x) if self.k == 3 else self.conv.conv(x))
-
-
 # The official OrderedDict: ("pc", level, branch) and ("c1", level, src, dst).
 T_ORDER = ([("pc", 0, k) for k in (1, 2, 3, 4)]
            + [("c1", 0, 2, 1), ("c1", 0, 3, 2), ("c1", 0, 3, 1), ("c1", 0, 4, 3), ("c1", 0, 4, 2),
@@ -190,13 +159,13 @@ class TDecoder(tnn.Module):
     mods = []
     for spec in T_ORDER:
       if spec[0] == "pc" and spec[1] == 4:
-        mods.append(TBlock(64, 32))
+        mods.append(TConvBlock(64, 32))
       elif spec[0] == "pc" and spec[1] == 5:
-        mods.append(TBlock(32, 16))
+        mods.append(TConvBlock(32, 16))
       elif spec[0] == "pc":
-        mods.append(TBlock(CH[spec[2]], CH[spec[2]]))
+        mods.append(TConvBlock(CH[spec[2]], CH[spec[2]]))
       elif spec[0] == "c1":
-        mods.append(TBlock(CH[spec[2]], CH[spec[3]], k=1))
+        mods.append(TConvBlock1x1(CH[spec[2]], CH[spec[3]]))
       else:
         mods.append(TConv3x3(16, 1))
     self.decoder = tnn.ModuleList(mods)
@@ -243,27 +212,6 @@ def fresh_torch_encoder():
   return model
 
 
-def state_dict_np(model):
-  return {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
-
-
-def images(seed=2):
-  return torch.rand(B, 3, H, W, generator=torch.Generator().manual_seed(seed))
-
-
-def nhwc(t):
-  return t.detach().numpy().transpose(0, 2, 3, 1)
-
-
-def rel_err(got, want):
-  got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-  return float(np.max(np.abs(got - want)) / np.max(np.abs(want)))
-
-
-def n_params(variables):
-  return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
-
-
 def run_encoder(variables, x, train):
   # Eagerly, op by op: HRNet repeats a few conv shapes hundreds of times, so
   # this compiles ~5x faster on CPU than one jit of the whole trunk.
@@ -278,8 +226,8 @@ def eval_outputs():
   model = fresh_torch_encoder().eval()
   variables = BACKBONE.encoder_from_torch(model.state_dict())
   with torch.no_grad():
-    want = [nhwc(f) for f in model(images())]
-  got = run_encoder(variables, jnp.asarray(nhwc(images())), False)
+    want = [to_nhwc(f) for f in model(rand_images(B, H, W, 2))]
+  got = run_encoder(variables, jnp.asarray(to_nhwc(rand_images(B, H, W, 2))), False)
   return want, got
 
 
@@ -289,7 +237,7 @@ def eval_outputs():
 def test_encoder_eval_matches_torch():
   want, got = eval_outputs()
   assert [g.shape for g in got] == FEATURE_SHAPES
-  errs = [rel_err(g, w) for g, w in zip(got, want)]
+  errs = [max_rel_err(g, w) for g, w in zip(got, want)]
   print("HRNet eval max rel errors", errs)
   assert max(errs) <= REL_TOL, errs
 
@@ -307,13 +255,13 @@ def test_encoder_train_matches_torch_with_running_stats():
   model64 = fresh_torch_encoder().double().train()
   old = torch_encoder_sd()
   variables = BACKBONE.encoder_from_torch(old)
-  x = images(3)
+  x = rand_images(B, H, W, 3)
   with torch.no_grad():  # Both update their running stats in place.
-    want32 = [nhwc(f) for f in model(x)]
-    want = [nhwc(f) for f in model64(x.double())]
-  got, updates = run_encoder(variables, jnp.asarray(nhwc(x)), True)
-  errs = [rel_err(g, w) for g, w in zip(got, want)]
-  torch_errs = [rel_err(g, w) for g, w in zip(want32, want)]
+    want32 = [to_nhwc(f) for f in model(x)]
+    want = [to_nhwc(f) for f in model64(x.double())]
+  got, updates = run_encoder(variables, jnp.asarray(to_nhwc(x)), True)
+  errs = [max_rel_err(g, w) for g, w in zip(got, want)]
+  torch_errs = [max_rel_err(g, w) for g, w in zip(want32, want)]
   print("HRNet train max rel errors vs float64 reference: JAX", errs, "PyTorch float32", torch_errs)
   assert max(errs) <= min(max(REL_TOL, 2 * max(torch_errs)), 5e-5), (errs, torch_errs)
   new = state_dict_np(model64)
@@ -323,7 +271,7 @@ def test_encoder_train_matches_torch_with_running_stats():
   stat_errs = []
   for key, value in stats.items():
     assert not np.allclose(value, old[key]), key
-    stat_errs.append(rel_err(value, new[key]))
+    stat_errs.append(max_rel_err(value, new[key]))
   print("HRNet running-stat max rel error vs float64", max(stat_errs))
   assert max(stat_errs) <= REL_TOL
 
@@ -336,14 +284,12 @@ def test_decoder_matches_torch():
       if name.endswith("bias"):
         p.uniform_(-0.1, 0.1)
   variables = BACKBONE.decoder_from_torch(model.state_dict())
-  g = torch.Generator().manual_seed(5)
-  feats = [torch.rand(B, c, H // 2 ** (i + 1), W // 2 ** (i + 1), generator=g)
-           for i, c in enumerate(CH)]
+  feats = rand_features(B, H, W, CH, 5)
   with torch.no_grad():
-    want = nhwc(model(feats))
-  got = jax.jit(hrnet.DHRNetDecoder().apply)(variables, [jnp.asarray(nhwc(f)) for f in feats])
+    want = to_nhwc(model(feats))
+  got = jax.jit(hrnet.DHRNetDecoder().apply)(variables, [jnp.asarray(to_nhwc(f)) for f in feats])
   assert got.shape == (B, H, W, 1) and got.dtype == jnp.float32
-  err = rel_err(got, want)
+  err = max_rel_err(got, want)
   print("D-HRNet decoder max rel error", err)
   assert err <= REL_TOL
   # Order of decoder.N: spot-check shapes against the listed ModuleList order.
@@ -356,23 +302,14 @@ def test_decoder_matches_torch():
 
 
 def test_parameter_counts():
-  enc_t = sum(p.numel() for p in TEncoder().parameters())
-  dec_t = sum(p.numel() for p in TDecoder().parameters())
-  enc = n_params(BACKBONE.encoder_template())
-  dec = n_params(BACKBONE.decoder_template())
-  print(f"D-HRNet parameters: encoder {enc:,} + decoder {dec:,} = {enc + dec:,} "
-        f"(torch reference {enc_t + dec_t:,}; paper ~10M)")
-  assert (enc, dec) == (enc_t, dec_t)
+  enc, dec = assert_parameter_counts_match("D-HRNet", BACKBONE, TEncoder(), TDecoder(),
+                                          "paper ~10M")
   assert 9.9e6 < enc + dec < 10.1e6
 
 
 def test_state_dict_round_trip_and_strictness():
   sd = torch_encoder_sd()
-  back = weights.flax_to_torch(BACKBONE.encoder_from_torch(sd))
-  kept = {k: v for k, v in sd.items() if not k.endswith("num_batches_tracked")}
-  assert set(back) == set(kept)
-  for k, v in kept.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  back = assert_round_trip(BACKBONE.encoder_from_torch, sd)
   for key in ("encoder.transition1.1.0.0.weight", "encoder.transition3.3.0.1.running_var",
               "encoder.stage4.2.fuse_layers.3.0.2.0.weight", "encoder.stage3.0.fuse_layers.0.2.1.bias",
               "encoder.layer1.0.downsample.0.weight"):
@@ -381,11 +318,7 @@ def test_state_dict_round_trip_and_strictness():
   del bad["encoder.stage2.0.fuse_layers.1.0.0.1.weight"]
   with pytest.raises(weights.ConversionError, match="stage2.0.fuse_layers.1.0.0.1.weight"):
     BACKBONE.encoder_from_torch(bad)
-  dec_sd = state_dict_np(TDecoder())
-  back = weights.flax_to_torch(BACKBONE.decoder_from_torch(dec_sd))
-  assert set(back) == set(dec_sd)
-  for k, v in dec_sd.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  assert_round_trip(BACKBONE.decoder_from_torch, state_dict_np(TDecoder()))
 
 
 def test_imagenet_rule():
@@ -397,10 +330,7 @@ def test_imagenet_rule():
                "classifier.weight": np.zeros((1000, 2048), np.float32),
                "classifier.bias": np.zeros(1000, np.float32)})
   back = weights.flax_to_torch(backbones.hrnet_imagenet_to_encoder(file))
-  kept = {k: v for k, v in sd.items() if not k.endswith("num_batches_tracked")}
-  assert set(back) == set(kept)
-  for k, v in kept.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  assert_state_dict_equal(back, without_bn_counters(sd))
   del file["stage4.0.branches.3.0.conv2.weight"]
   with pytest.raises(weights.ConversionError, match="stage4.0.branches.3.0.conv2.weight"):
     backbones.hrnet_imagenet_to_encoder(file)

@@ -12,13 +12,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from torch_ref import F, max_rel_err, to_nchw, to_nhwc, torch
+from torch_modules import (assert_close, assert_state_dict_equal, random_biases_and_slopes,
+                           state_dict_np, t_bilinear, t_warp)
+from torch_ref import F, to_nchw, to_nhwc, torch
 
 from mono_vifi_jax import weights
 from mono_vifi_jax.models import ifrnet
 from mono_vifi_jax.models.layers import ConvTranspose2d
-
-TOL = 1e-5
 
 # (out channels, kernel, padding) of each encoder level's stride-2 conv, and
 # (channels, side channels, transposed-conv outputs) of decoder4..decoder1.
@@ -90,19 +90,6 @@ class TEncoder(tnn.Module):
     return out
 
 
-def t_warp(img, flow):
-  """Backward warp through a normalised grid and grid_sample (border, align_corners=True)."""
-  b, _, h, w = flow.shape
-  gx = torch.linspace(-1.0, 1.0, w).view(1, 1, w).expand(b, h, w)
-  gy = torch.linspace(-1.0, 1.0, h).view(1, h, 1).expand(b, h, w)
-  grid = torch.stack([gx + flow[:, 0] / ((w - 1.0) / 2.0), gy + flow[:, 1] / ((h - 1.0) / 2.0)], -1)
-  return F.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=True)
-
-
-def t_bilinear(x, size=None, scale_factor=None):
-  return F.interpolate(x, size=size, scale_factor=scale_factor, mode="bilinear", align_corners=False)
-
-
 class TIFRNet(tnn.Module):
 
   def __init__(self, size):
@@ -146,39 +133,14 @@ class TIFRNet(tnn.Module):
     return out
 
 
-def randomised(model, seed):
-  """Default init, then PReLU slopes in [-0.25, 0.75) and biases in ±0.1."""
-  g = torch.Generator().manual_seed(seed)
-  with torch.no_grad():
-    for name, p in model.named_parameters():
-      if p.ndim == 1 and name.endswith("weight"):  # PReLU
-        p.copy_(torch.rand(p.shape, generator=g) - 0.25)
-      elif name.endswith("bias"):
-        p.copy_((torch.rand(p.shape, generator=g) - 0.5) * 0.2)
-  return model.eval()
-
-
 # ----------------------------------------------------------------------------- helpers
-
-
-def assert_close(name, got, want, tol=TOL):
-  got, want = np.asarray(got), np.asarray(want)
-  assert got.shape == want.shape, (name, got.shape, want.shape)
-  err = float(np.max(np.abs(got - want)))
-  rel = max_rel_err(got, want)
-  print(f"{name}: max abs {err:.3e}, rel {rel:.3e}")
-  assert rel <= tol, f"{name}: max abs error {err:.3e}, relative {rel:.3e} > {tol}"
-
-
-def torch_state_dict(model):
-  return {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
 
 
 @functools.lru_cache(maxsize=None)
 def reference(size):
   torch.manual_seed(0)
-  model = randomised(TIFRNet(size), seed=1 if size == "large" else 2)
-  return model, ifrnet.ifrnet_from_torch(torch_state_dict(model), size)
+  model = random_biases_and_slopes(TIFRNet(size), seed=1 if size == "large" else 2)
+  return model, ifrnet.ifrnet_from_torch(state_dict_np(model), size)
 
 
 def frames(batch, h, w, seed):
@@ -235,7 +197,7 @@ def test_conv_transpose_k4_s2_p1_matches_torch():
   x = rng.standard_normal((2, 5, 7, 6)).astype(np.float32)
   t = tnn.ConvTranspose2d(6, 4, 4, 2, 1)
   layer = ConvTranspose2d(4, 4, 2, 1)
-  variables = weights.torch_to_flax(torch_state_dict(t), layer.init(jax.random.PRNGKey(0), x))
+  variables = weights.torch_to_flax(state_dict_np(t), layer.init(jax.random.PRNGKey(0), x))
   got = layer.apply(variables, x)
   with torch.no_grad():
     want = to_nhwc(t(to_nchw(x)))
@@ -287,11 +249,9 @@ def test_small_flows_at_320x1024_match_torch():
 @pytest.mark.parametrize("size", ["small", "large"])
 def test_round_trip_and_key_layout(size):
   t_model, variables = reference(size)
-  sd = torch_state_dict(t_model)
+  sd = state_dict_np(t_model)
   back = weights.flax_to_torch(variables)
-  assert set(back) == set(sd)
-  for k, v in sd.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  assert_state_dict_equal(back, sd)
   # A few keys spelled out, so a renamed module fails loudly here.
   for k in ("encoder.pyramid1.0.0.weight", "encoder.pyramid4.1.1.weight",
             "decoder4.convblock.1.conv2.1.weight", "decoder1.convblock.1.conv5.bias",
@@ -321,4 +281,4 @@ def test_checkpoint_formats_and_errors():
   assert "decoder3.convblock.1.conv6.weight" in str(info.value)
   # A large checkpoint does not fit the small model: shapes are reported.
   with pytest.raises(weights.ConversionError, match="mis-shaped"):
-    ifrnet.ifrnet_from_torch(torch_state_dict(reference("large")[0]), "small")
+    ifrnet.ifrnet_from_torch(state_dict_np(reference("large")[0]), "small")

@@ -3,8 +3,9 @@
 The references keep the official module tree (``downsample_layers``, ``stem2``,
 ``stages.<i>.<j>`` with ``ddwconv.conv``/``bn1``/``norm``/``pwconv1``/...,
 ``xca.temperature``, ``pos_embd.token_projection``; the decoder's ``decoder``
-ModuleList of ConvBlock{conv: Conv3x3{pad, conv}}), so their state dicts have
-the official key layout. Weights are random, with layer scales, LayerNorm
+ModuleList of ConvBlock{conv: Conv3x3{pad, conv}}, torch_modules.TDepthDecoder
+with Lite-Mono's bilinear upsampling), so their state dicts have the official
+key layout. Weights are random, with layer scales, LayerNorm
 affines, BN statistics and XCA temperatures away from their initial values
 (layer scales at 1e-6 would hide almost any bug). Errors are relative to the
 largest magnitude of the reference: max|jax − torch| / max|torch|.
@@ -17,10 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
-import torch.nn.functional as F
 from flax import traverse_util
-from torch import nn as tnn
+from torch_modules import (TDepthDecoder, assert_parameter_counts_match, assert_round_trip,
+                           assert_state_dict_equal, rand_images, state_dict_np,
+                           without_bn_counters)
+from torch_ref import F, max_rel_err, to_nhwc, torch
 
 from mono_vifi_jax import weights
 from mono_vifi_jax.models import backbones, litemono
@@ -29,7 +31,10 @@ REL_TOL = 1e-5
 DIMS, DEPTHS, HEADS = (48, 80, 128), (4, 4, 10), 8
 SCHEDULES = {192: ((1, 2, 3), (1, 2, 3), (1, 2, 3, 1, 2, 3, 2, 4, 6)),
              320: ((1, 2, 5), (1, 2, 5), (1, 2, 5, 1, 2, 5, 2, 4, 10))}
+DEC_CH = tuple(c // 2 for c in DIMS)
 BACKBONE = backbones.get_backbone("litemono")
+
+tnn = torch.nn
 
 
 # --- PyTorch reference --------------------------------------------------------
@@ -170,47 +175,9 @@ class TEncoder(tnn.Module):
     return feats
 
 
-class TConv3x3(tnn.Module):
-
-  def __init__(self, cin, cout):
-    super().__init__()
-    self.conv = tnn.Conv2d(cin, cout, 3)
-
-  def forward(self, x):
-    return self.conv(F.pad(x, (1, 1, 1, 1), mode="reflect"))
-
-
-class TConvBlock(tnn.Module):
-
-  def __init__(self, cin, cout):
-    super().__init__()
-    self.conv = TConv3x3(cin, cout)
-
-  def forward(self, x):
-    return F.elu(self.conv(x))
-
-
-class TDecoder(tnn.Module):
-
-  def __init__(self):
-    super().__init__()
-    dec = [c // 2 for c in DIMS]
-    blocks = []
-    for i in (2, 1, 0):
-      blocks.append(TConvBlock(DIMS[-1] if i == 2 else dec[i + 1], dec[i]))
-      blocks.append(TConvBlock(dec[i] + (DIMS[i - 1] if i > 0 else 0), dec[i]))
-    blocks.append(TConv3x3(dec[0], 1))
-    self.decoder = tnn.ModuleList(blocks)
-
-  def forward(self, feats):
-    up = functools.partial(F.interpolate, scale_factor=2, mode="bilinear", align_corners=False)
-    x = feats[-1]
-    for k, i in enumerate((2, 1, 0)):
-      x = up(self.decoder[2 * k](x))
-      if i > 0:
-        x = torch.cat([x, feats[i - 1]], 1)
-      x = self.decoder[2 * k + 1](x)
-    return torch.sigmoid(up(self.decoder[6](x)))
+def t_decoder():
+  """Lite-Mono's DepthDecoder: bilinear ×2 upsampling, and once more on the disparity."""
+  return TDepthDecoder(DIMS, DEC_CH, upsample="bilinear", upsample_disp=True)
 
 
 def randomise(model, seed):
@@ -240,27 +207,6 @@ def torch_encoder(height=192, drop_path_rate=0.2):
   return randomise(TEncoder(height, drop_path_rate), 1)
 
 
-def state_dict_np(model):
-  return {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
-
-
-def images(b, h, w, seed=2):
-  return torch.rand(b, 3, h, w, generator=torch.Generator().manual_seed(seed))
-
-
-def nhwc(t):
-  return t.detach().numpy().transpose(0, 2, 3, 1)
-
-
-def rel_err(got, want):
-  got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-  return float(np.max(np.abs(got - want)) / np.max(np.abs(want)))
-
-
-def n_params(variables):
-  return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
-
-
 # --- Flax side ----------------------------------------------------------------
 
 
@@ -277,10 +223,10 @@ def eval_outputs():
   """(reference features, Flax features, variables) at 192×640, batch 1."""
   model = torch_encoder().eval()
   variables = BACKBONE.encoder_from_torch(model.state_dict())
-  x = images(1, 192, 640)
+  x = rand_images(1, 192, 640, 2)
   with torch.no_grad():
-    want = [nhwc(f) for f in model(x)]
-  got = jitted_encoder(192, 640, False)(variables, jnp.asarray(nhwc(x)))
+    want = [to_nhwc(f) for f in model(x)]
+  got = jitted_encoder(192, 640, False)(variables, jnp.asarray(to_nhwc(x)))
   return want, got, variables
 
 
@@ -290,7 +236,7 @@ def eval_outputs():
 def test_encoder_eval_matches_torch_at_192x640():
   want, got, _ = eval_outputs()
   assert [g.shape for g in got] == [(1, 48, 160, 48), (1, 24, 80, 80), (1, 12, 40, 128)]
-  errs = [rel_err(g, w) for g, w in zip(got, want)]
+  errs = [max_rel_err(g, w) for g, w in zip(got, want)]
   print("Lite-Mono eval max rel errors", errs)
   assert max(errs) <= REL_TOL, errs
   # The branches matter: at γ = 0.25..0.75 the output is far from the stem.
@@ -301,11 +247,11 @@ def test_encoder_train_matches_torch_with_running_stats_at_192x512():
   model = randomise(TEncoder(192, drop_path_rate=0.0), 1).train()
   old = state_dict_np(model)
   variables = BACKBONE.encoder_from_torch(old)
-  x = images(1, 192, 512, seed=3)
+  x = rand_images(1, 192, 512, 3)
   with torch.no_grad():
-    want = [nhwc(f) for f in model(x)]  # Updates the running stats in place.
-  got, updates = jitted_encoder(192, 512, True)(variables, jnp.asarray(nhwc(x)))
-  errs = [rel_err(g, w) for g, w in zip(got, want)]
+    want = [to_nhwc(f) for f in model(x)]  # Updates the running stats in place.
+  got, updates = jitted_encoder(192, 512, True)(variables, jnp.asarray(to_nhwc(x)))
+  errs = [max_rel_err(g, w) for g, w in zip(got, want)]
   print("Lite-Mono train max rel errors", errs)
   assert max(errs) <= REL_TOL, errs
   new = state_dict_np(model)
@@ -313,21 +259,22 @@ def test_encoder_train_matches_torch_with_running_stats_at_192x512():
   assert len(stats) == 2 * (3 + 15)  # 3 stem BNs + 15 DilatedConv BNs, mean and var
   for key, value in stats.items():
     assert not np.allclose(value, old[key]), key
-    assert rel_err(value, new[key]) <= REL_TOL, key
+    assert max_rel_err(value, new[key]) <= REL_TOL, key
 
 
 def test_decoder_matches_torch():
   torch.manual_seed(4)
-  model = randomise(TDecoder(), 5).eval()
+  model = randomise(t_decoder(), 5).eval()
   variables = BACKBONE.decoder_from_torch(model.state_dict())
   g = torch.Generator().manual_seed(6)
   feats = [torch.randn(2, c, 192 // 2 ** (i + 2), 640 // 2 ** (i + 2), generator=g)
            for i, c in enumerate(DIMS)]
   with torch.no_grad():
-    want = nhwc(model(feats))
-  got = jax.jit(litemono.LiteMonoDecoder().apply)(variables, [jnp.asarray(nhwc(f)) for f in feats])
+    want = to_nhwc(model(feats))
+  got = jax.jit(litemono.LiteMonoDecoder().apply)(variables,
+                                                  [jnp.asarray(to_nhwc(f)) for f in feats])
   assert got.shape == (2, 192, 640, 1) and got.dtype == jnp.float32
-  err = rel_err(got, want)
+  err = max_rel_err(got, want)
   print("Lite-Mono decoder max rel error", err)
   assert err <= REL_TOL
   assert sorted({k.split(".")[1] for k in model.state_dict()}, key=int) == [str(i) for i in range(7)]
@@ -446,13 +393,8 @@ def test_encoder_needs_dropout_rng_only_when_training():
 
 
 def test_parameter_counts():
-  enc_t = sum(p.numel() for p in torch_encoder().parameters())
-  dec_t = sum(p.numel() for p in TDecoder().parameters())
-  enc = n_params(BACKBONE.encoder_template())
-  dec = n_params(BACKBONE.decoder_template())
-  print(f"Lite-Mono parameters: encoder {enc:,} + decoder {dec:,} = {enc + dec:,} "
-        f"(torch reference {enc_t + dec_t:,}; paper 3.1M)")
-  assert (enc, dec) == (enc_t, dec_t)
+  enc, dec = assert_parameter_counts_match("Lite-Mono", BACKBONE, torch_encoder(), t_decoder(),
+                                          "paper 3.1M")
   # The unused DilatedConv norms are part of it: 2·C each for 3 + 3 + 9 blocks.
   params = BACKBONE.encoder_template()["params"]
   masked = jax.tree_util.tree_map(lambda p, m: 0 if m else int(np.prod(p.shape)), params,
@@ -463,23 +405,14 @@ def test_parameter_counts():
 
 def test_state_dict_round_trip_and_strictness():
   sd = state_dict_np(torch_encoder())
-  variables = BACKBONE.encoder_from_torch(sd)
-  back = weights.flax_to_torch(variables)
-  kept = {k: v for k, v in sd.items() if not k.endswith("num_batches_tracked")}
-  assert set(back) == set(kept)
-  for k, v in kept.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  back = assert_round_trip(BACKBONE.encoder_from_torch, sd)
   assert "stages.2.8.norm.weight" in back and "stages.2.9.pos_embd.token_projection.weight" not in back
   bad = dict(sd)
   del bad["stages.0.0.norm.bias"]
   bad["stages.0.3.xca.bogus"] = np.zeros(3, np.float32)
   with pytest.raises(weights.ConversionError, match="stages.0.0.norm.bias"):
     BACKBONE.encoder_from_torch(bad)
-  dec_sd = state_dict_np(TDecoder())
-  back = weights.flax_to_torch(BACKBONE.decoder_from_torch(dec_sd))
-  assert set(back) == set(dec_sd)
-  for k, v in dec_sd.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  assert_round_trip(BACKBONE.decoder_from_torch, state_dict_np(t_decoder()))
 
 
 def test_trainable_mask_excludes_only_the_unused_norms():
@@ -495,15 +428,12 @@ def test_trainable_mask_excludes_only_the_unused_norms():
 
 def test_imagenet_rule():
   sd = state_dict_np(torch_encoder())
-  enc_keys = [k for k in sd if not k.endswith("num_batches_tracked")]
   file = {"model": {**sd, "norm.weight": np.ones(128, np.float32), "norm.bias": np.zeros(128, np.float32),
                     "head.weight": np.zeros((1000, 128), np.float32),
                     "head.bias": np.zeros(1000, np.float32)}}
   variables = backbones.litemono_imagenet_to_encoder(file)
   back = weights.flax_to_torch(variables)
-  assert set(back) == set(enc_keys)
-  for k in enc_keys:
-    np.testing.assert_array_equal(back[k], sd[k], err_msg=k)
+  assert_state_dict_equal(back, without_bn_counters(sd))
   # A key missing from the file keeps the fresh value (model_dict.update), or
   # is an error when no fresh variables are given.
   partial = {k: v for k, v in file["model"].items() if not k.startswith("stages.1.0.pwconv1")}

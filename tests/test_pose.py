@@ -1,9 +1,9 @@
-"""PoseDecoder against a PyTorch monodepth2 pose decoder written here from primitives.
+"""PoseDecoder against a PyTorch monodepth2 pose decoder written from primitives.
 
-The reference keeps posenet's ``net`` ModuleList, so its state dict has
-Mono-ViFI's ``pose`` key layout. The pose encoder is ``ResNetEncoder`` with two
-input images, whose PyTorch parity (train and eval) is tested in
-test_resnet.py. Errors are relative: max|jax − torch| / max|torch|.
+The reference (torch_modules.TPoseDecoder) keeps posenet's ``net`` ModuleList,
+so its state dict has Mono-ViFI's ``pose`` key layout. The pose encoder is
+``ResNetEncoder`` with two input images, whose PyTorch parity (train and eval)
+is tested in test_resnet.py. Errors are relative: max|jax − torch| / max|torch|.
 """
 
 import functools
@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
-from torch import nn as tnn
+from torch_modules import TPoseDecoder, assert_state_dict_equal, state_dict_np
+from torch_ref import max_rel_err, to_nhwc, torch
 
 from mono_vifi_jax import geometry, weights
 from mono_vifi_jax.models import pretrained
@@ -23,35 +23,6 @@ from mono_vifi_jax.models.resnet import ResNetEncoder
 B, H, W = 2, 64, 192
 REL_TOL = 1e-5
 NUM_FRAMES = 2
-
-
-class TorchPoseDecoder(tnn.Module):
-  """posenet.PoseDecoder(num_input_features=1, num_frames_to_predict_for=2)."""
-
-  def __init__(self):
-    super().__init__()
-    self.net = tnn.ModuleList([
-        tnn.Conv2d(512, 256, 1), tnn.Conv2d(256, 256, 3, 1, 1), tnn.Conv2d(256, 256, 3, 1, 1),
-        tnn.Conv2d(256, 6 * NUM_FRAMES, 1)])
-    self.relu = tnn.ReLU()
-
-  def forward(self, f4):
-    x = self.relu(self.net[0](f4))
-    for i in (1, 2, 3):
-      x = self.net[i](x)
-      if i != 3:
-        x = self.relu(x)
-    x = 0.01 * x.mean(3).mean(2).view(-1, NUM_FRAMES, 1, 6)
-    return x[..., :3], x[..., 3:]
-
-
-def nhwc(t):
-  return t.detach().numpy().transpose(0, 2, 3, 1)
-
-
-def rel_err(got, want):
-  got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-  return float(np.max(np.abs(got - want)) / np.max(np.abs(want)))
 
 
 def decoder_template():
@@ -66,18 +37,18 @@ def jitted_decoder():
 
 def test_decoder_matches_torch():
   torch.manual_seed(0)
-  model = TorchPoseDecoder()
+  model = TPoseDecoder(NUM_FRAMES)
   g = torch.Generator().manual_seed(1)
   f4 = torch.rand(B, 512, H // 32, W // 32, generator=g)
   with torch.no_grad():
     want_aa, want_t = model(f4)
   variables = weights.torch_to_flax(model.state_dict(), decoder_template(), what="pose")
-  features = [None] * 4 + [jnp.asarray(nhwc(f4))]  # Only the last feature is read.
+  features = [None] * 4 + [jnp.asarray(to_nhwc(f4))]  # Only the last feature is read.
   aa, t = jitted_decoder()(variables, features)
   assert aa.shape == t.shape == (B, NUM_FRAMES, 3)
   assert aa.dtype == t.dtype == jnp.float32
-  assert rel_err(aa, want_aa[:, :, 0].numpy()) <= REL_TOL
-  assert rel_err(t, want_t[:, :, 0].numpy()) <= REL_TOL
+  assert max_rel_err(aa, want_aa[:, :, 0].numpy()) <= REL_TOL
+  assert max_rel_err(t, want_t[:, :, 0].numpy()) <= REL_TOL
   # A bare feature map works as well as the encoder's list.
   aa2, t2 = jitted_decoder()(variables, features[-1])
   np.testing.assert_array_equal(aa2, aa)
@@ -109,12 +80,10 @@ def test_decoder_relu_placement(layer):
 
 def test_decoder_keys_round_trip_and_count():
   torch.manual_seed(0)
-  sd = {k: v.numpy().copy() for k, v in TorchPoseDecoder().state_dict().items()}
+  sd = state_dict_np(TPoseDecoder(NUM_FRAMES))
   assert set(sd) == {f"net.{i}.{leaf}" for i in range(4) for leaf in ("weight", "bias")}
   back = weights.flax_to_torch(weights.torch_to_flax(sd, decoder_template()))
-  assert set(back) == set(sd)
-  for k, v in sd.items():
-    np.testing.assert_array_equal(back[k], v, err_msg=k)
+  assert_state_dict_equal(back, sd)
   count = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(decoder_template()))
   assert count == sum(v.size for v in sd.values()) == 1_314_572
 

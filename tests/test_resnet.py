@@ -1,9 +1,10 @@
-"""ResNetEncoder against a PyTorch ResNet18 written here with torchvision's names.
+"""ResNetEncoder against a PyTorch ResNet18 written with torchvision's names.
 
-The reference is built from torch.nn primitives with torchvision's attribute
-names (``conv1``, ``bn1``, ``layer1.0.downsample.1``, ``fc``) inside an
-``encoder`` attribute, as Mono-ViFI's depth and pose encoders hold it, so its
-state dict has the checkpoint's key layout. Errors are relative to the
+The reference (torch_modules.TResNetEncoder) is built from torch.nn primitives
+with torchvision's attribute names (``conv1``, ``bn1``,
+``layer1.0.downsample.1``, ``fc``) inside an ``encoder`` attribute, as
+Mono-ViFI's depth and pose encoders hold it, so its state dict has the
+checkpoint's key layout. Errors are relative to the
 largest magnitude of the reference output: max|jax − torch| / max|torch|.
 """
 
@@ -13,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
-from torch import nn as tnn
+from torch_modules import TResNetEncoder, rand_images, random_batchnorm, state_dict_np
+from torch_ref import max_rel_err, to_nhwc, torch
 
 from mono_vifi_jax import weights
 from mono_vifi_jax.models import pretrained
@@ -31,94 +32,14 @@ FEATURE_SHAPES = [(B, H // 2, W // 2, 64), (B, H // 4, W // 4, 64), (B, H // 8, 
 # --- PyTorch reference --------------------------------------------------------
 
 
-class TorchBasicBlock(tnn.Module):
-
-  def __init__(self, inplanes, planes, stride):
-    super().__init__()
-    self.conv1 = tnn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
-    self.bn1 = tnn.BatchNorm2d(planes)
-    self.relu = tnn.ReLU()
-    self.conv2 = tnn.Conv2d(planes, planes, 3, 1, 1, bias=False)
-    self.bn2 = tnn.BatchNorm2d(planes)
-    self.downsample = None
-    if stride != 1 or inplanes != planes:
-      self.downsample = tnn.Sequential(tnn.Conv2d(inplanes, planes, 1, stride, bias=False),
-                                       tnn.BatchNorm2d(planes))
-
-  def forward(self, x):
-    y = self.relu(self.bn1(self.conv1(x)))
-    y = self.bn2(self.conv2(y))
-    shortcut = x if self.downsample is None else self.downsample(x)
-    return self.relu(y + shortcut)
-
-
-class TorchResNet18(tnn.Module):
-
-  def __init__(self, in_channels=3):
-    super().__init__()
-    self.conv1 = tnn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
-    self.bn1 = tnn.BatchNorm2d(64)
-    self.relu = tnn.ReLU()
-    self.maxpool = tnn.MaxPool2d(3, 2, 1)
-    inplanes = 64
-    for s, planes in enumerate((64, 128, 256, 512)):
-      stride = 1 if s == 0 else 2
-      blocks = [TorchBasicBlock(inplanes, planes, stride), TorchBasicBlock(planes, planes, 1)]
-      setattr(self, f"layer{s + 1}", tnn.Sequential(*blocks))
-      inplanes = planes
-    self.avgpool = tnn.AdaptiveAvgPool2d(1)
-    self.fc = tnn.Linear(512, 1000)
-
-
-class TorchEncoder(tnn.Module):
-  """Mono-ViFI's DepthEncoder / posenet ResnetEncoder forward."""
-
-  def __init__(self, num_input_images=1):
-    super().__init__()
-    self.encoder = TorchResNet18(3 * num_input_images)
-
-  def forward(self, x):
-    e = self.encoder
-    x = (x - 0.45) / 0.225
-    feats = [e.relu(e.bn1(e.conv1(x)))]
-    feats.append(e.layer1(e.maxpool(feats[-1])))
-    for layer in (e.layer2, e.layer3, e.layer4):
-      feats.append(layer(feats[-1]))
-    return feats
-
-
 def make_torch_encoder(num_input_images, seed=0):
   """A reference encoder with random convs and random BN affine + running stats."""
   torch.manual_seed(seed)
-  model = TorchEncoder(num_input_images)
-  with torch.no_grad():
-    for m in model.modules():
-      if isinstance(m, tnn.Conv2d):
-        tnn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-      elif isinstance(m, tnn.BatchNorm2d):
-        m.weight.uniform_(0.5, 1.5)
-        m.bias.normal_(0.0, 0.1)
-        m.running_mean.normal_(0.0, 0.1)
-        m.running_var.uniform_(0.5, 1.5)
-  return model
-
-
-def state_dict_np(model):
-  return {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+  return random_batchnorm(TResNetEncoder(num_input_images), kaiming_convs=True)
 
 
 def torch_images(num_input_images, seed=1):
-  g = torch.Generator().manual_seed(seed)
-  return torch.rand(B, 3 * num_input_images, H, W, generator=g)
-
-
-def nhwc(t):
-  return t.detach().numpy().transpose(0, 2, 3, 1)
-
-
-def rel_err(got, want):
-  got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-  return float(np.max(np.abs(got - want)) / np.max(np.abs(want)))
+  return rand_images(B, H, W, seed, channels=3 * num_input_images)
 
 
 # --- Flax side ----------------------------------------------------------------
@@ -145,10 +66,10 @@ def test_eval_matches_torch(num_input_images):
   variables = convert(model.state_dict(), num_input_images)
   x = torch_images(num_input_images)
   with torch.no_grad():
-    want = [nhwc(f) for f in model(x)]
-  got = jitted_apply(num_input_images, False)(variables, jnp.asarray(nhwc(x)))
+    want = [to_nhwc(f) for f in model(x)]
+  got = jitted_apply(num_input_images, False)(variables, jnp.asarray(to_nhwc(x)))
   assert [g.shape for g in got] == FEATURE_SHAPES
-  errs = [rel_err(g, w) for g, w in zip(got, want)]
+  errs = [max_rel_err(g, w) for g, w in zip(got, want)]
   assert max(errs) <= REL_TOL, errs
 
 
@@ -158,9 +79,9 @@ def test_train_matches_torch_including_running_stats(num_input_images):
   variables = convert(model.state_dict(), num_input_images)
   x = torch_images(num_input_images)
   with torch.no_grad():
-    want = [nhwc(f) for f in model(x)]  # Updates the running stats in place.
-  got, updates = jitted_apply(num_input_images, True)(variables, jnp.asarray(nhwc(x)))
-  errs = [rel_err(g, w) for g, w in zip(got, want)]
+    want = [to_nhwc(f) for f in model(x)]  # Updates the running stats in place.
+  got, updates = jitted_apply(num_input_images, True)(variables, jnp.asarray(to_nhwc(x)))
+  errs = [max_rel_err(g, w) for g, w in zip(got, want)]
   assert max(errs) <= REL_TOL, errs
 
   old_sd = state_dict_np(make_torch_encoder(num_input_images))
@@ -170,7 +91,7 @@ def test_train_matches_torch_including_running_stats(num_input_images):
   for key, value in stats.items():
     assert key.endswith(("running_mean", "running_var"))
     assert not np.allclose(value, old_sd[key]), key  # The update did happen.
-    assert rel_err(value, new_sd[key]) <= REL_TOL, key
+    assert max_rel_err(value, new_sd[key]) <= REL_TOL, key
   # Parameters are not touched by a forward pass.
   assert set(updates) == {"batch_stats"}
 
@@ -179,7 +100,7 @@ def test_running_var_update_uses_unbiased_variance():
   """On the stem BN the update must use var·n/(n−1), n = B·H/2·W/2 samples."""
   model = make_torch_encoder(1)
   variables = convert(model.state_dict(), 1)
-  _, updates = jitted_apply(1, True)(variables, jnp.asarray(nhwc(torch_images(1))))
+  _, updates = jitted_apply(1, True)(variables, jnp.asarray(to_nhwc(torch_images(1))))
   with torch.no_grad():
     e = model.encoder
     pre = e.conv1((torch_images(1) - 0.45) / 0.225)
@@ -189,7 +110,7 @@ def test_running_var_update_uses_unbiased_variance():
   want = 0.9 * old + 0.1 * unbiased
   got = np.asarray(updates["batch_stats"]["encoder"]["bn1"]["var"])
   assert n > 1
-  assert rel_err(got, want) <= REL_TOL
+  assert max_rel_err(got, want) <= REL_TOL
 
 
 def test_state_dict_round_trip():
@@ -250,10 +171,10 @@ def test_imagenet_six_channel_rule():
       np.testing.assert_array_equal(flat1[k], flat2[k], err_msg=k)
   # Behaviour: two identical frames through the 2-image encoder = one frame
   # through the 1-image encoder.
-  x = jnp.asarray(nhwc(torch_images(1)))
+  x = jnp.asarray(to_nhwc(torch_images(1)))
   f1 = jitted_apply(1, False)(v1, x)
   f2 = jitted_apply(2, False)(v2, jnp.concatenate([x, x], -1))
-  errs = [rel_err(a, b) for a, b in zip(f2, f1)]
+  errs = [max_rel_err(a, b) for a, b in zip(f2, f1)]
   assert max(errs) <= REL_TOL, errs
 
 
@@ -262,7 +183,7 @@ def test_parameter_counts():
     template = pretrained.encoder_template(18, n)
     count = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(template["params"]))
     assert count == RESNET18_PARAMS + extra
-    torch_count = sum(p.numel() for name, p in TorchEncoder(n).named_parameters()
+    torch_count = sum(p.numel() for name, p in TResNetEncoder(n).named_parameters()
                       if not name.startswith("encoder.fc."))
     assert count == torch_count
     stats = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(template["batch_stats"]))
