@@ -13,6 +13,8 @@ changes. Fields (all overridable as ``--config.<field>=<value>``):
   directory from ``experiments/train_vfi.py`` or ``mono_vifi_jax.convert``);
   ``eval_vfi_size`` / ``eval_vfi_weights`` for evaluation (IFRNet-S officially);
   ``init_weights`` (ImageNet-converted encoders, or a previous run's weights);
+  ``pretrain_vfi`` / ``pretrain_vfi_steps``: without ``vfi_weights``, first
+  pre-train the teacher on the same data (the demo);
   ``use_pi`` (the paper's π in the flow encoding; off = the official code).
 * optimisation: AdamW ``lr``, ``weight_decay``; ``num_epochs`` with a ×0.1 step
   decay at each of ``decay_epochs``; ``clip_norm``; ``encoder_double_update``
@@ -49,6 +51,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.vfi_weights = ""
   c.allow_random_vfi = False
   c.pretrain_vfi = False  # with vfi_weights empty: pre-train the teacher in <workdir>/vfi first
+  c.pretrain_vfi_steps = 0  # steps of that pre-training (0: configs/vfi.py:synthetic's)
   c.eval_vfi_size = "small"
   c.eval_vfi_weights = ""
   c.init_weights = ""

@@ -54,8 +54,6 @@ import numpy as np
 from mono_vifi_jax import pretrained_io, weights
 from mono_vifi_jax.models import backbones as model_backbones
 from mono_vifi_jax.models import ifrnet, pretrained
-from mono_vifi_jax.models.depth_decoder import RESNET_NUM_CH_DEC, DepthDecoder
-from mono_vifi_jax.models.fusion import FusionModule
 from mono_vifi_jax.models.pose import PoseDecoder
 from mono_vifi_jax.models.resnet import NUM_CH_ENC
 
@@ -79,8 +77,6 @@ TRAINING_STATE = ("epoch", "step_in_total", "batch_idx", "optimizer", "lr_schedu
 # The training resolution of every KITTI config, used when neither the file nor the caller says.
 DEFAULT_SIZE = (192, 640)
 DATA_PARALLEL_PREFIX = "module."
-# Input size of the size-independent templates (a multiple of the ResNet's stride 32).
-_TEMPLATE_SIZE = (64, 64)
 
 
 # --------------------------------------------------------------------------- templates
@@ -89,33 +85,6 @@ _TEMPLATE_SIZE = (64, 64)
 def _abstract_init(module, *args) -> Mapping[str, Any]:
   """Shapes of ``module.init(key, *args)`` without computing anything."""
   return jax.eval_shape(lambda *a: module.init(jax.random.PRNGKey(0), *a), *args)
-
-
-def _resnet_features(height: int, width: int) -> List[jax.ShapeDtypeStruct]:
-  """Abstract ``ResNetEncoder`` outputs for a ``[1, H, W, 3]`` input (strides 2 … 32)."""
-  return [jax.ShapeDtypeStruct((1, height // 2 ** (i + 1), width // 2 ** (i + 1), c), jnp.float32)
-          for i, c in enumerate(NUM_CH_ENC)]
-
-
-def resnet18_encoder_template(height: int, width: int) -> Mapping[str, Any]:
-  del height, width  # a ResNet's parameters do not depend on the input size
-  return pretrained.encoder_template(18, 1)
-
-
-def resnet18_decoder_template(height: int, width: int) -> Mapping[str, Any]:
-  del height, width  # convolutions only: any multiple of 32 gives the same shapes
-  return _abstract_init(DepthDecoder(NUM_CH_ENC, RESNET_NUM_CH_DEC),
-                        _resnet_features(*_TEMPLATE_SIZE))
-
-
-def resnet18_fusion_template(height: int, width: int) -> Mapping[str, Any]:
-  del height, width
-  h, w = _TEMPLATE_SIZE
-  feats = _resnet_features(h, w)
-  flow = jax.ShapeDtypeStruct((1, h, w, 2), jnp.float32)
-  mask = jax.ShapeDtypeStruct((1, h, w, 1), jnp.float32)
-  return _abstract_init(FusionModule(num_ch_enc=NUM_CH_ENC, first_level_scale=2), feats, feats,
-                        feats, flow, flow, mask)
 
 
 def pose_encoder_template(height: int, width: int) -> Mapping[str, Any]:
@@ -150,18 +119,16 @@ class Backbone:
 
 
 # Lower-case names; the official ``--backbone`` spellings (``ResNet18``,
-# ``LiteMono``, ``DHRNet``) lower-case onto them.
-BACKBONES: Dict[str, Backbone] = {
-    "resnet18": Backbone(encoder=resnet18_encoder_template, decoder=resnet18_decoder_template,
-                         fusion=resnet18_fusion_template, encoder_ignore=pretrained.RESNET_IGNORE),
-}
+# ``LiteMono``, ``DHRNet``) lower-case onto them. Filled from the model
+# registry (``models.backbones``) below; ``register_backbone`` adds more.
+BACKBONES: Dict[str, Backbone] = {}
 # The pose network is a ResNet18 in every official config, whatever the depth backbone.
 POSE_TEMPLATES = {"pose_encoder": (pose_encoder_template, pretrained.RESNET_IGNORE),
                   "pose": (pose_decoder_template, weights.DEFAULT_IGNORE)}
 
 
 def _from_model_registry(name: str) -> Backbone:
-  """A converter entry for a backbone of ``models.backbones`` (Lite-Mono, D-HRNet)."""
+  """A converter entry for a backbone of ``models.backbones``."""
   b = model_backbones.get_backbone(name)
 
   def fusion_template(height: int, width: int) -> Mapping[str, Any]:
@@ -182,7 +149,7 @@ def register_backbone(name: str, backbone: Backbone) -> None:
   BACKBONES[name.lower()] = backbone
 
 
-for _name in ("litemono", "dhrnet"):
+for _name in model_backbones.BACKBONES:
   BACKBONES[_name] = _from_model_registry(_name)
 
 

@@ -13,6 +13,7 @@ key                    shape, dtype          meaning
 ``frames_affine``      [B, 3, H, W, 3] f32   the affine view r_k of each frame
 ``frame_affine_aug``   [B, H, W, 3] f32      colour-augmented affine centre frame
 ``K``                  [B, 3, 3] f32         intrinsics in pixels at H×W
+``inv_K`` (optional)   [B, 4, 4] f32         host ``pinv`` of the 4×4 K (else computed here)
 ``Rc``                 [B, 3, 3] f32         rectification matrix of the affine view
 ``ratio``              [B] f32               zoom factor of the affine view
 ``angle``              [B] f32               its rotation, degrees (counter-clockwise)
@@ -30,7 +31,6 @@ from typing import Any, Dict, Mapping, Tuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mono_vifi_jax import affine, geometry, losses, xla_options
 from mono_vifi_jax.models import backbones
@@ -93,10 +93,7 @@ class Networks:
     but may differ between CPU, GPU and TPU, so a fresh init is reproducible
     on the same kind of machine (pre-trained weights do not depend on it).
     """
-    bits = np.asarray(jax.random.key_data(rng), np.uint32).reshape(-1)[-2:]
-    key = jax.random.wrap_key_data(np.concatenate([bits, bits ^ np.uint32(0x9E3779B9)]),
-                                   impl="rbg")
-    return xla_options.jit(self._init, static_argnums=(1, 2))(key, height, width)
+    return xla_options.jit(self._init, static_argnums=(1, 2))(rbg_key(rng), height, width)
 
   def _init(self, rng: Array, height: int, width: int) -> Dict[str, Dict[str, Any]]:
     keys = dict(zip(TRAINED + ("vfi", "decoder_init"), jax.random.split(rng, len(TRAINED) + 2)))
@@ -122,8 +119,19 @@ class Networks:
     return {k: dict(v) for k, v in out.items()}
 
 
+def rbg_key(rng: Array) -> Array:
+  """An ``"rbg"`` key from the bits of any key (raw ``uint32[2]`` or typed); traceable."""
+  bits = jnp.ravel(jax.random.key_data(rng)).astype(jnp.uint32)[-2:]
+  return jax.random.wrap_key_data(jnp.concatenate([bits, bits ^ jnp.uint32(0x9E3779B9)]),
+                                  impl="rbg")
+
+
 def intrinsics_4x4(k3: Array) -> Tuple[Array, Array]:
-  """``[B, 3, 3]`` pixel intrinsics -> (K, K⁻¹) as ``[B, 4, 4]`` (pinv, as the reference)."""
+  """``[B, 3, 3]`` pixel intrinsics -> (K, K⁻¹) as ``[B, 4, 4]`` (pinv, as the reference).
+
+  On the device; batches from ``data.pipeline`` carry numpy's ``inv_K``, which
+  ``compute_losses`` prefers (bit-equal to the reference's).
+  """
   b = k3.shape[0]
   k = jnp.tile(jnp.eye(4, dtype=jnp.float32), (b, 1, 1)).at[:, :3, :3].set(k3.astype(jnp.float32))
   return k, jnp.linalg.pinv(k)
@@ -219,6 +227,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   c_m1, c_0, c_1 = c[:, 0], c[:, 1], c[:, 2]
   a_m1, a_0, a_1 = a[:, 0], a[:, 1], a[:, 2]
   k, inv_k = intrinsics_4x4(batch["K"])
+  if "inv_K" in batch:  # the data pipeline's, numpy's pinv as the reference
+    inv_k = batch["inv_K"].astype(jnp.float32)
   bsz = c.shape[0]
   embt = jnp.full((bsz, 1, 1, 1), EMBT, jnp.float32)
   stack = lambda *xs: jnp.stack(xs)
@@ -258,6 +268,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   # 4. Single-frame (and affine-view) disparities from the one depth decoder.
   sf_calls = [0, 1, 2] + ([5, 6, 7] if use_affine else [])
   disp_sf = jax.vmap(lambda f: nets.depth.apply({"params": params["depth"]}, f))(_take(feats, sf_calls))
+  disp_sf = disp_sf.astype(jnp.float32)  # losses in float32 also with bfloat16 compute
 
   # 5. Multi-frame: neighbour features aligned by the VFI flows and fused.
   #    t: (−1, 0, +1); nt: (−1, nt, 0); pt: (0, pt, +1).
@@ -267,6 +278,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
           vfi["flow0"][jnp.array(by_target)], vfi["flow1"][jnp.array(by_target)],
           vfi["mask"][jnp.array(by_target)])
   disp_mf = jax.vmap(lambda f: nets.depth_mf.apply({"params": params["depth_mf"]}, f))(fused)
+  disp_mf = disp_mf.astype(jnp.float32)
   depth_sf = geometry.disp_to_depth(disp_sf)[1]
   depth_mf = geometry.disp_to_depth(disp_mf)[1]
 

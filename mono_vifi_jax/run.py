@@ -44,6 +44,8 @@ def ensure_teacher(config: ml_collections.ConfigDict, workdir: str) -> ml_collec
     vfi_config.height, vfi_config.width = config.height, config.width
     vfi_config.crop_height, vfi_config.crop_width = config.height - 16, config.width - 32
     vfi_config.seed = config.seed
+    if config.pretrain_vfi_steps > 0:
+      vfi_config.total_steps = config.pretrain_vfi_steps
     if config.dataset.name == "synthetic":
       vfi_config.dataset = "synthetic"
       vfi_config.synthetic_config = config.dataset.synthetic_config

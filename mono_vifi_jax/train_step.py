@@ -136,12 +136,15 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   opt_enc = _set_lr(state.opt_state["encoder"], lr)
   # Parameters the encoder's forward never reads (Lite-Mono's unused norms) have
   # no gradient in PyTorch, so AdamW skips them: no update, no weight decay.
-  trainable = nets.backbone.trainable_mask(p_enc)
+  backbone = getattr(nets, "backbone", None)
+  trainable = backbone.trainable_mask(p_enc) if backbone is not None and backbone.unused_params \
+      else None
   new_enc = p_enc
   for _ in range(copies):
     upd_enc, opt_enc = tx.update(g_enc, opt_enc, new_enc)
-    upd_enc = jax.tree_util.tree_map(lambda u, keep: u if keep else jnp.zeros_like(u),
-                                     upd_enc, trainable)
+    if trainable is not None:
+      upd_enc = jax.tree_util.tree_map(lambda u, keep: u if keep else jnp.zeros_like(u),
+                                       upd_enc, trainable)
     new_enc = optax.apply_updates(new_enc, upd_enc)
 
   new_params = dict(new_rest, encoder=new_enc)

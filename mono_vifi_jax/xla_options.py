@@ -54,8 +54,10 @@ class _Jit:
   def lower(self, *args, **kwargs):
     return self._get().lower(*args, **kwargs)
 
-  def eval_shape(self, *args, **kwargs):
-    return self._get().eval_shape(*args, **kwargs)
+  def __getattr__(self, name):  # the rest of the jitted function's API (trace, _cache_size, ...)
+    if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted"):
+      raise AttributeError(name)
+    return getattr(self._get(), name)
 
 
 def jit(fun: Optional[Callable] = None, **kwargs):

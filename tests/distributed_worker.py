@@ -25,7 +25,10 @@ def main(out, num_processes, process_id, port):
   from mono_vifi_jax.data import fake  # pylint: disable=import-outside-toplevel
 
   nets = mono_vifi.Networks.resnet18("small")
-  tx = ts.make_optimizer()
+  # Adam's epsilon 1 (above every |g|), as step_fixtures.REAL_EPS: with 1e-8 the
+  # first steps move each element by ±lr whatever |g| is, so float noise in
+  # near-zero gradient components flips whole steps.
+  tx = ts.make_optimizer(eps=1.0)
   mesh = ts.make_data_mesh()
   sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
   state = ts.create_train_state(nets.init(jax.random.PRNGKey(0), H, W), jax.random.PRNGKey(1), tx)

@@ -14,7 +14,8 @@ import pytest
 from flax import traverse_util
 
 import step_fixtures as fx
-from mono_vifi_jax import mono_vifi, train_step
+from mono_vifi_jax import mono_vifi, pretrained_io, train_step
+from mono_vifi_jax.evaluation import predictor as predictor_lib
 from mono_vifi_jax.models import litemono
 
 # Lite-Mono is built for an official training size (its dilation schedule) and,
@@ -28,7 +29,7 @@ def _nets(name):
 
 
 @pytest.mark.parametrize("name", ["litemono", "dhrnet"])
-def test_one_train_step(name):
+def test_one_train_step_then_predict(name, tmp_path):
   nets = _nets(name)
   variables = nets.init(jax.random.PRNGKey(0), fx.H, fx.W)
   tx = train_step.make_optimizer(lr=1e-3)
@@ -59,6 +60,19 @@ def test_one_train_step(name):
     for k in old:
       same = np.array_equal(old[k], upd[k])
       assert same == k.startswith(unused), k
+
+  # The trained weights, exported as training does, load in the predictor,
+  # which builds the backbone named in the metadata.
+  variables = predictor_lib.variables_from_state(new.params, new.batch_stats, new.vfi)
+  h, w = BUILD_SIZE[name]
+  pretrained_io.save_pretrained(str(tmp_path / "w"), variables,
+                                {"backbone": name, "height": h, "width": w, "vfi_size": fx.VFI_SIZE})
+  model = "both" if name == "dhrnet" else "single"  # Lite-Mono: one forward at 192×640
+  pred = predictor_lib.Predictor(str(tmp_path / "w"), model=model, batch_size=1)
+  assert pred.nets.backbone.name == name
+  out = pred.predict(fx.batch()["frames"][:1] if model == "both" else fx.batch()["frames"][:1, 1])
+  for v in out.values():
+    assert v.shape == (1, h, w) and np.all((v > 0) & (v < 1))
 
 
 def test_litemono_drop_path_is_drawn_per_encoder_call():

@@ -64,7 +64,7 @@ def assert_matches_state_dict(variables, state_dict, skip=("num_batches_tracked"
 @pytest.fixture(scope="module")
 def nets():
   """The torch modules and random Flax-side variables of one depth checkpoint."""
-  fusion_vars, fusion_sd = random_flax_state_dict(convert.resnet18_fusion_template(H, W), 1)
+  fusion_vars, fusion_sd = random_flax_state_dict(convert.get_backbone("resnet18").fusion(H, W), 1)
   return {
       "encoder": random_batchnorm(TResNetEncoder(1), 2).eval(),
       "depth": random_batchnorm(TDepthDecoder(), 3).eval(),

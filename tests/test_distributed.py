@@ -50,10 +50,9 @@ def test_two_processes_match_one(tmp_path):
   # Decoders, fusion and pose networks agree to 1e-5 relative. The shared
   # encoder gets a looser bound: many of its gradients are noise-level
   # cancelling sums (a conv followed by BatchNorm has no gradient along a
-  # per-channel constant shift), and AdamW's first steps move every element by
-  # about lr·sign(g) whatever |g| is, so the all-reduce's summation order flips
-  # those elements' steps (measured: 1.2e-4 relative after 2 steps, doubled
-  # updates included). The losses above still agree to 1e-5.
+  # per-channel constant shift), which the all-reduce's summation order moves.
+  # (The worker uses Adam eps 1: with 1e-8 the first steps are ±lr whatever
+  # |g| is, and such flipped signs moved even the decoders by 1.3e-4.)
   def rel(keys):
     diff = np.sqrt(sum(float(np.sum((a[k] - b[k]) ** 2)) for k in keys))
     return diff / np.sqrt(sum(float(np.sum(a[k] ** 2)) for k in keys))

@@ -27,11 +27,17 @@ import pytest
 
 import step_fixtures as sf
 from mono_vifi_jax import affine, geometry, losses, mono_vifi
+from mono_vifi_jax.data import pipeline
 
 TARGETS = ("0", "nt", "pt")
 TERM_TOL = 1e-5
 STATS_TOL = 1e-5
-GRAD_TOL = 1e-4
+# The worst gradient leaf is the encoder's first conv kernel: a sum over every
+# input position of opposite-sign products in front of BatchNorm, where the
+# float32 summation order of the vmapped and the per-call programs alone moves
+# it by ~1.3e-4 (relative to its largest entry); every other leaf agrees to
+# ~1e-5. A wrong term or call order moves the terms by > 1e-3 (tests below).
+GRAD_TOL = 3e-4
 
 
 def _term_names(use_affine):
@@ -352,3 +358,41 @@ def test_intrinsics_inverse_is_numpy_pinv():
   np.testing.assert_allclose(inv_k, np.linalg.pinv(want), rtol=0, atol=1e-6)
   np.testing.assert_allclose(np.asarray(inv_k) @ want, np.broadcast_to(np.eye(4), want.shape),
                              atol=1e-6)
+
+
+def test_batch_inv_k_is_used_when_given():
+  """Pipeline batches carry numpy's K⁻¹ (``inv_K``); compute_losses uses it."""
+  params, stats, vfi = sf.split_variables(sf.variables())
+  base = {k: jnp.asarray(v) for k, v in sf.batch().items()}
+  fn = jax.jit(lambda b: mono_vifi.compute_losses(params, stats, vfi, b, sf.loss_key(),
+                                                  nets=sf.nets(), use_affine=False)[0])
+  exact = np.stack([pipeline.inverse_intrinsics(k) for k in sf.batch()["K"]])
+  loss_np = fn(dict(base, inv_K=jnp.asarray(exact)))
+  scaled = exact.copy()
+  scaled[:, :2, :3] *= 1.2  # a different back-projection: another loss
+  loss_scaled = fn(dict(base, inv_K=jnp.asarray(scaled)))
+  loss_device = fn(base)  # no inv_K: the device's pinv
+  assert abs(float(loss_np) - float(loss_device)) <= 1e-4 * abs(float(loss_device))
+  assert abs(float(loss_scaled) - float(loss_np)) > 1e-3 * abs(float(loss_np))
+
+
+def test_bfloat16_compute_keeps_float32_losses():
+  """``dtype=bfloat16``: convolutions in bf16, parameters, disparities and losses float32."""
+  params, stats, vfi = sf.split_variables(sf.variables())
+  batch = {k: jnp.asarray(v) for k, v in sf.batch().items()}
+
+  def run(nets):
+    fn = jax.jit(lambda p: mono_vifi.compute_losses(p, stats, vfi, batch, sf.loss_key(), nets=nets,
+                                                    use_affine=False))
+    return fn(params)
+
+  loss32, (_, terms32, out32) = run(sf.nets())
+  loss16, (stats16, terms16, out16) = run(mono_vifi.Networks.resnet18(sf.VFI_SIZE,
+                                                                      dtype=jnp.bfloat16))
+  assert loss16.dtype == jnp.float32 and out16["disp/0"].dtype == jnp.float32
+  assert all(v.dtype == jnp.float32 for v in jax.tree_util.tree_leaves(stats16))
+  assert np.isfinite(float(loss16))
+  # bf16 has 8 mantissa bits: the terms move by about 1%, not more.
+  np.testing.assert_allclose(float(loss16), float(loss32), rtol=3e-2)
+  for k in ("base/sf_0", "base/mf_0", "svdc/0"):
+    np.testing.assert_allclose(float(terms16[k]), float(terms32[k]), rtol=1e-1, atol=1e-4)

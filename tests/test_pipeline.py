@@ -65,8 +65,9 @@ def test_batch_keys_shapes_dtypes(split):
   want = {
       "frames": ((2, 3, H, W, 3), f32), "frames_aug": ((2, 3, H, W, 3), f32),
       "frames_affine": ((2, 3, H, W, 3), f32), "frame_affine_aug": ((2, H, W, 3), f32),
-      "K": ((2, 3, 3), f32), "Rc": ((2, 3, 3), f32), "ratio": ((2,), f32), "angle": ((2,), f32),
-      "box": ((2, 4), i32), "crop_offset": ((2, 2), i32), "valid_mask_rec": ((2, H, W, 1), f32),
+      "K": ((2, 3, 3), f32), "inv_K": ((2, 4, 4), f32), "Rc": ((2, 3, 3), f32),
+      "ratio": ((2,), f32), "angle": ((2,), f32), "box": ((2, 4), i32),
+      "crop_offset": ((2, 2), i32), "valid_mask_rec": ((2, H, W, 1), f32),
       "valid_mask_cons": ((2, H, W, 1), f32), "flip": ((2,), np.bool_),
       "color_aug": ((2,), np.bool_), "index": ((2,), i32),
   }
@@ -77,6 +78,10 @@ def test_batch_keys_shapes_dtypes(split):
   # K at H×W from the normalised KITTI K.
   np.testing.assert_allclose(b["K"][0], [[0.58 * W, 0, 0.5 * W], [0, 1.92 * H, 0.5 * H], [0, 0, 1]],
                              rtol=1e-6)
+  # inv_K is numpy's pinv of the 4×4 K, as the reference dataset computes it.
+  k4 = np.eye(4, dtype=f32)
+  k4[:3, :3] = b["K"][0]
+  np.testing.assert_array_equal(b["inv_K"][0], np.linalg.pinv(k4))
   assert np.all((b["ratio"] >= 1.2) & (b["ratio"] < 2.0))
   assert np.all(np.abs(b["angle"]) <= 5.0)
 

@@ -34,6 +34,8 @@ Keys, with B the per-host batch size and H×W the network input size:
 * ``frames_aug``: float32 ``[B, 3, H, W, 3]``, colour-jittered copies
   (``color_aug``); equal to ``frames`` where ``color_aug`` is False.
 * ``K``: float32 ``[B, 3, 3]`` pixel intrinsics at H×W of the centre frame.
+* ``inv_K``: float32 ``[B, 4, 4]``, ``np.linalg.pinv`` of ``[[K, 0], [0, 1]]``
+  (``inverse_intrinsics``, as the reference dataset's ``inv_K``).
 * ``flip``, ``color_aug``: bool ``[B]``, the two coin flips of each sample
   (the flip mirrors every native frame; K is unchanged, as in the reference).
 * ``index``: int32 ``[B]`` triplet index of each sample in the split.
@@ -496,6 +498,19 @@ def pixel_intrinsics(K_norm: np.ndarray, height: int, width: int) -> np.ndarray:
   return K
 
 
+def inverse_intrinsics(K: np.ndarray) -> np.ndarray:
+  """``[3, 3]`` pixel K → ``[4, 4]`` K⁻¹ as the official dataset computes it.
+
+  ``np.linalg.pinv`` of the float32 4×4 ``[[K, 0], [0, 1]]``; the device's
+  pinv differs from it by ~2e-7, which moves the photometric terms by ~1e-5.
+  """
+  k4 = np.eye(4, dtype=np.float32)
+  k4[:3, :3] = K
+  if not np.all(np.isfinite(k4)):  # a split without intrinsics: K and K⁻¹ are NaN
+    return np.full((4, 4), np.nan, np.float32)
+  return np.linalg.pinv(k4).astype(np.float32)
+
+
 def _read(split: FrameSplit, i: int) -> Dict[str, np.ndarray]:
   try:
     ex = split.source[int(i)]
@@ -594,6 +609,7 @@ def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: in
       "frames": np.stack([augment.to_float(f) for f in frames]),
       "frames_aug": np.stack([augment.to_float(f) for f in jittered[:3]]),
       "K": K,
+      "inv_K": inverse_intrinsics(K),
       "flip": np.bool_(do_flip),
       "color_aug": np.bool_(do_color),
       "index": np.int32(t),
