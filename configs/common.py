@@ -23,7 +23,7 @@ changes. Fields (all overridable as ``--config.<field>=<value>``):
 * augmentation: ``shared_color_jitter`` (False = per-image draws, as the
   official code with torchvision ≥ 0.8).
 * run: ``seed``, ``total_steps`` (> 0 overrides ``num_epochs``), ``log_every``,
-  ``checkpoint_every``, ``keep_checkpoints``, ``eval_every_epochs``,
+  ``checkpoint_every``, ``keep_checkpoints``, ``eval_every_epochs``, ``eval_every_steps`` (0: off),
   ``num_vis``, ``num_workers``, ``dtype`` (``float32`` or ``bfloat16`` compute).
 """
 
@@ -74,6 +74,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.checkpoint_every = 1000
   c.keep_checkpoints = 3
   c.eval_every_epochs = 1
+  c.eval_every_steps = 0
   c.num_vis = 4
   c.num_workers = 0
   c.dtype = "float32"

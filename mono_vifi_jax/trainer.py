@@ -46,8 +46,8 @@ def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
 
 def _global_batch(local: Dict[str, np.ndarray], sharding) -> Dict[str, jax.Array]:
   """Host-local numpy batch -> global arrays sharded along the batch axis."""
-  keys = ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "Rc", "ratio", "angle",
-          "box", "valid_mask_rec", "valid_mask_cons")
+  keys = ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "inv_K", "Rc", "ratio",
+          "angle", "box", "valid_mask_rec", "valid_mask_cons")
   return {k: jax.make_array_from_process_local_data(sharding, np.asarray(local[k]))
           for k in keys if k in local}
 
@@ -113,7 +113,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     workdir: run directory: config.json, checkpoints/, metrics.jsonl,
       tensorboard/, pictures.
     evaluate_fn: optional ``f(state, nets, step) -> {name: value}`` run at the end of
-      each ``config.eval_every_epochs`` epochs and at the end.
+      each ``config.eval_every_epochs`` epochs, every ``config.eval_every_steps``
+      steps (if > 0) and at the end.
 
   Returns:
     (final state, last logged metrics).
@@ -183,6 +184,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
         checkpointer.save(done, state)
       if evaluate_fn is not None and (
           done == total_steps
+          or (config.get("eval_every_steps", 0) > 0 and done % config.eval_every_steps == 0)
           or (end_of_epoch and (done // steps_per_epoch) % config.eval_every_epochs == 0)):
         results = evaluate_fn(state, nets, done)
         writer.write(done, results, prefix="eval/")

@@ -21,6 +21,7 @@ from typing import Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
@@ -149,6 +150,31 @@ def _linear_taps(in_size: int, out_size: int, align_corners: bool):
   return i0, i1, lam
 
 
+def _linear_matrix(in_size: int, out_size: int, align_corners: bool) -> np.ndarray:
+  """``[out, in]`` float32 matrix of PyTorch's 1-D linear interpolation.
+
+  Row ``o`` holds ``1 − λ`` at ``i0`` and ``λ`` at ``i1`` (summed where they
+  coincide at the border), the taps and weights of ``_linear_taps`` computed
+  with the same float32 arithmetic on the host.
+  """
+  f32 = np.float32
+  dst = np.arange(out_size, dtype=f32)
+  if align_corners:
+    scale = f32((in_size - 1) / (out_size - 1) if out_size > 1 else 0.0)
+    src = dst * scale
+  else:
+    src = (dst + f32(0.5)) * f32(in_size / out_size) - f32(0.5)
+    src = np.maximum(src, f32(0.0))
+  i0 = np.minimum(np.floor(src).astype(np.int64), in_size - 1)
+  i1 = np.minimum(i0 + 1, in_size - 1)
+  lam = (src - i0.astype(f32)).astype(f32)
+  mat = np.zeros((out_size, in_size), f32)
+  rows = np.arange(out_size)
+  np.add.at(mat, (rows, i0), f32(1.0) - lam)
+  np.add.at(mat, (rows, i1), lam)
+  return mat
+
+
 def resize_bilinear(x: Array, size: Tuple[int, int], align_corners: bool = False) -> Array:
   """``F.interpolate(mode="bilinear", antialias=False)`` by output size, NHWC.
 
@@ -158,6 +184,11 @@ def resize_bilinear(x: Array, size: Tuple[int, int], align_corners: bool = False
   No antialiasing when downsampling (unlike ``jax.image.resize``'s default), so
   a ×0.5 resize with ``align_corners=False`` is the mean of each 2×2 block.
 
+  Computed as two small dense matrix products (rows, then columns) at full
+  float32 precision rather than gathers: the same two-tap sums, but a
+  gradient that is a matrix product too instead of a scatter-add, which
+  compiles and runs much faster (D-HRNet's fuse layers, IFRNet, the decoders).
+
   Args:
     x: ``[B, H, W, C]``.
     size: ``(out_h, out_w)``.
@@ -166,6 +197,22 @@ def resize_bilinear(x: Array, size: Tuple[int, int], align_corners: bool = False
   Returns:
     ``[B, out_h, out_w, C]``.
   """
+  out_h, out_w = int(size[0]), int(size[1])
+  _, in_h, in_w, _ = x.shape
+  if (out_h, out_w) == (in_h, in_w):
+    return x
+  hi = jax.lax.Precision.HIGHEST
+  if out_h != in_h:
+    a_h = jnp.asarray(_linear_matrix(in_h, out_h, align_corners), x.dtype)
+    x = jnp.einsum("oh,nhwc->nowc", a_h, x, precision=hi)
+  if out_w != in_w:
+    a_w = jnp.asarray(_linear_matrix(in_w, out_w, align_corners), x.dtype)
+    x = jnp.einsum("pw,nowc->nopc", a_w, x, precision=hi)
+  return x
+
+
+def _resize_bilinear_gather(x: Array, size: Tuple[int, int], align_corners: bool = False) -> Array:
+  """``resize_bilinear`` by gathers (the two taps per output), for the tests."""
   out_h, out_w = int(size[0]), int(size[1])
   _, in_h, in_w, _ = x.shape
   if (out_h, out_w) == (in_h, in_w):

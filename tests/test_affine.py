@@ -264,8 +264,9 @@ def test_rotations_match_torchvision_reconstruction(rng):
   # on unit-variance noise.
   np.testing.assert_allclose(ref, ref2, atol=1e-4)
   np.testing.assert_allclose(warp.rotate(img, angles.astype(np.float32)), ref, atol=1e-4)
-  # The host version follows torchvision's arithmetic (bit-exact on an FMA CPU).
-  np.testing.assert_allclose(affine._tv_rotate_np(img, angles), ref, atol=1e-6)
+  # The host version follows torchvision's arithmetic: bit-exact where PyTorch's
+  # kernel takes the FMA path it emulates, ~1e-5 apart on CPUs where it does not.
+  np.testing.assert_allclose(affine._tv_rotate_np(img, angles), ref, atol=3e-5)
 
 
 def test_rotation_matches_pil_on_float_images(rng):

@@ -268,12 +268,17 @@ def test_encoder_train_matches_torch_with_running_stats():
   stats = weights.flax_to_torch({"batch_stats": updates["batch_stats"]})
   n_bn = sum(isinstance(m, tnn.BatchNorm2d) for m in model.modules())
   assert len(stats) == 2 * n_bn
-  stat_errs = []
+  new32 = state_dict_np(model)
+  stat_errs, torch_stat_errs = [], []
   for key, value in stats.items():
     assert not np.allclose(value, old[key]), key
     stat_errs.append(max_rel_err(value, new[key]))
-  print("HRNet running-stat max rel error vs float64", max(stat_errs))
-  assert max(stat_errs) <= REL_TOL
+    torch_stat_errs.append(max_rel_err(new32[key], new[key]))
+  print("HRNet running-stat max rel error vs float64: JAX", max(stat_errs), "PyTorch float32",
+        max(torch_stat_errs))
+  # As for the features: float32 summation order alone moves a few variances by
+  # ~1e-5 relative (observed 1.02e-5 on one CPU), so the bound is PyTorch's own.
+  assert max(stat_errs) <= min(max(REL_TOL, 2 * max(torch_stat_errs)), 5e-5)
 
 
 def test_decoder_matches_torch():

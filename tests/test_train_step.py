@@ -314,8 +314,10 @@ def test_real_step_matches_torch_fed_jax_gradients(real_run):
     (loss, (stats, _, _)), grads = sf.jit_loss_and_grad(True)(
         ref.params(), stats, s0.vfi, batch, rng)
     np.testing.assert_allclose(metrics[k]["loss"], loss, rtol=1e-5)
-    # The gradient comes from another XLA program: ~1e-5 apart in the pose nets.
-    np.testing.assert_allclose(metrics[k]["grad_norm"], ref.step(grads), rtol=5e-5)
+    # The gradient comes from another XLA program (the fused step vs a standalone
+    # loss-and-grad), with another float32 summation order: ~1e-5 apart in the
+    # pose nets, up to 8e-5 in the norm on some CPUs.
+    np.testing.assert_allclose(metrics[k]["grad_norm"], ref.step(grads), rtol=2e-4)
     np.testing.assert_allclose(metrics[k]["learning_rate"], sf.REAL_LR, rtol=1e-6)
     single.step(grads)
     want = ref.params()

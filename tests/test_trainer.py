@@ -69,3 +69,15 @@ def test_resume_refuses_a_different_config(tmp_path):
 def test_non_finite_metric_is_named():
   with pytest.raises(metric_writer.NonFiniteError, match="step 7: loss_dc = nan"):
     metric_writer.check_finite({"loss": 1.0, "loss_dc": float("nan")}, 7)
+
+
+def test_global_batch_keeps_every_key_the_objective_reads():
+  from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import fake  # pylint: disable=import-outside-toplevel
+  local = fake.random_batch(32, 64, 2)
+  local["_mask"] = np.ones(2, bool)  # host-only bookkeeping is dropped
+  mesh = ts.make_data_mesh()
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  out = trainer._global_batch(local, sharding)  # pylint: disable=protected-access
+  assert set(out) == set(local) - {"_mask"}
+  np.testing.assert_array_equal(np.asarray(out["inv_K"]), local["inv_K"])

@@ -68,6 +68,20 @@ def test_resize_bilinear_matches_torch(rng, align_corners, size):
   np.testing.assert_allclose(warp.resize_bilinear(img, size, align_corners), to_nhwc(ref), atol=3e-6)
 
 
+@pytest.mark.parametrize("align_corners", [False, True])
+@pytest.mark.parametrize("shape,size", [((6, 9), (12, 18)), ((12, 40), (48, 160)), ((96, 320), (64, 192)),
+                                        ((1, 5), (4, 9)), ((5, 7), (11, 3)), ((7, 9), (7, 20))])
+def test_resize_matrices_equal_the_two_tap_gathers(rng, align_corners, shape, size):
+  """The matrix-product resize sums the same two taps as the gather form."""
+  img = rng.standard_normal((2, *shape, 3)).astype(np.float32)
+  mat = warp._linear_matrix(shape[0], size[0], align_corners)
+  assert mat.shape == (size[0], shape[0])
+  np.testing.assert_allclose(mat.sum(1), 1.0, atol=1e-6)
+  assert np.all(np.count_nonzero(mat, axis=1) <= 2)
+  np.testing.assert_allclose(warp.resize_bilinear(img, size, align_corners),
+                             warp._resize_bilinear_gather(img, size, align_corners), atol=1e-6)
+
+
 def test_half_resize_is_block_mean(rng):
   img = rng.standard_normal((1, 8, 6, 2)).astype(np.float32)
   block = img.reshape(1, 4, 2, 3, 2, 2).mean(axis=(2, 4))
