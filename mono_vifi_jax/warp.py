@@ -135,42 +135,36 @@ def flow_warp(img: Array, flow: Array) -> Array:
   return bilinear_sample(img, pixel_grid(hh, ww) + flow, "border")
 
 
-def _linear_taps(in_size: int, out_size: int, align_corners: bool):
-  """Source indices and weights of PyTorch's 1-D linear interpolation."""
-  dst = jnp.arange(out_size, dtype=jnp.float32)
-  if align_corners:
-    scale = (in_size - 1) / (out_size - 1) if out_size > 1 else 0.0
-    src = dst * scale
-  else:
-    src = (dst + 0.5) * (in_size / out_size) - 0.5
-    src = jnp.maximum(src, 0.0)  # PyTorch clamps negative source positions to 0.
-  i0 = jnp.minimum(jnp.floor(src).astype(jnp.int32), in_size - 1)
-  i1 = jnp.minimum(i0 + 1, in_size - 1)
-  lam = src - i0.astype(jnp.float32)
-  return i0, i1, lam
+def linear_taps(in_size: int, out_size: int, align_corners: bool):
+  """PyTorch's 1-D linear interpolation taps, on the host in float32.
 
-
-def _linear_matrix(in_size: int, out_size: int, align_corners: bool) -> np.ndarray:
-  """``[out, in]`` float32 matrix of PyTorch's 1-D linear interpolation.
-
-  Row ``o`` holds ``1 − λ`` at ``i0`` and ``λ`` at ``i1`` (summed where they
-  coincide at the border), the taps and weights of ``_linear_taps`` computed
-  with the same float32 arithmetic on the host.
+  Returns:
+    ``(i0, i1, lam)``: ``[out]`` int64 source indices and float32 weights, the
+    output being ``(1 − lam)·x[i0] + lam·x[i1]``. Source positions follow
+    ``src = dst · (in − 1) / (out − 1)`` with ``align_corners=True`` and
+    ``src = (dst + ½) · in / out − ½``, clamped at 0, with False.
   """
   f32 = np.float32
   dst = np.arange(out_size, dtype=f32)
   if align_corners:
-    scale = f32((in_size - 1) / (out_size - 1) if out_size > 1 else 0.0)
+    scale = f32(in_size - 1) / f32(out_size - 1) if out_size > 1 else f32(0)
     src = dst * scale
   else:
-    src = (dst + f32(0.5)) * f32(in_size / out_size) - f32(0.5)
-    src = np.maximum(src, f32(0.0))
+    scale = f32(in_size) / f32(out_size)
+    src = np.maximum((dst + f32(0.5)) * scale - f32(0.5), f32(0))  # PyTorch clamps at 0.
   i0 = np.minimum(np.floor(src).astype(np.int64), in_size - 1)
   i1 = np.minimum(i0 + 1, in_size - 1)
   lam = (src - i0.astype(f32)).astype(f32)
-  mat = np.zeros((out_size, in_size), f32)
+  return i0, i1, lam
+
+
+def _linear_matrix(in_size: int, out_size: int, align_corners: bool) -> np.ndarray:
+  """``[out, in]`` float32 matrix of ``linear_taps``: row ``o`` holds ``1 − λ``
+  at ``i0`` and ``λ`` at ``i1`` (summed where they coincide at the border)."""
+  i0, i1, lam = linear_taps(in_size, out_size, align_corners)
+  mat = np.zeros((out_size, in_size), np.float32)
   rows = np.arange(out_size)
-  np.add.at(mat, (rows, i0), f32(1.0) - lam)
+  np.add.at(mat, (rows, i0), np.float32(1.0) - lam)
   np.add.at(mat, (rows, i1), lam)
   return mat
 
@@ -217,10 +211,10 @@ def _resize_bilinear_gather(x: Array, size: Tuple[int, int], align_corners: bool
   _, in_h, in_w, _ = x.shape
   if (out_h, out_w) == (in_h, in_w):
     return x
-  y0, y1, ly = _linear_taps(in_h, out_h, align_corners)
-  x0, x1, lx = _linear_taps(in_w, out_w, align_corners)
-  ly = ly.astype(x.dtype)[None, :, None, None]
-  lx = lx.astype(x.dtype)[None, None, :, None]
+  y0, y1, ly = linear_taps(in_h, out_h, align_corners)
+  x0, x1, lx = linear_taps(in_w, out_w, align_corners)
+  ly = jnp.asarray(ly, x.dtype)[None, :, None, None]
+  lx = jnp.asarray(lx, x.dtype)[None, None, :, None]
   rows = jnp.take(x, y0, axis=1) * (1 - ly) + jnp.take(x, y1, axis=1) * ly
   return jnp.take(rows, x0, axis=2) * (1 - lx) + jnp.take(rows, x1, axis=2) * lx
 

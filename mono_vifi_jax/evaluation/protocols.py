@@ -53,6 +53,7 @@ from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
+from mono_vifi_jax import warp
 from mono_vifi_jax.evaluation import metrics
 
 # Depth range of the network output (``disp_to_depth``'s defaults).
@@ -102,21 +103,6 @@ def _as_map(x, what: str) -> np.ndarray:
   return a
 
 
-def _linear_taps(in_size: int, out_size: int, align_corners: bool):
-  dst = np.arange(out_size, dtype=np.float32)
-  if align_corners:
-    scale = np.float32(in_size - 1) / np.float32(out_size - 1) if out_size > 1 else np.float32(0)
-    src = dst * scale
-  else:
-    scale = np.float32(in_size) / np.float32(out_size)
-    # PyTorch clamps negative source positions to 0.
-    src = np.maximum((dst + np.float32(0.5)) * scale - np.float32(0.5), np.float32(0))
-  i0 = np.minimum(np.floor(src).astype(np.int64), in_size - 1)
-  i1 = np.minimum(i0 + 1, in_size - 1)
-  lam = (src - i0.astype(np.float32)).astype(np.float32)
-  return i0, i1, lam
-
-
 def resize_bilinear(x, size: Sequence[int], align_corners: bool) -> np.ndarray:
   """``F.interpolate(mode="bilinear")`` of ``[..., h, w]`` maps to ``size = (H, W)``, float32.
 
@@ -128,8 +114,8 @@ def resize_bilinear(x, size: Sequence[int], align_corners: bool) -> np.ndarray:
   in_h, in_w = x.shape[-2:]
   if (out_h, out_w) == (in_h, in_w):
     return x.copy()
-  y0, y1, ly = _linear_taps(in_h, out_h, align_corners)
-  x0, x1, lx = _linear_taps(in_w, out_w, align_corners)
+  y0, y1, ly = warp.linear_taps(in_h, out_h, align_corners)
+  x0, x1, lx = warp.linear_taps(in_w, out_w, align_corners)
   ly = ly[:, None]
   rows = np.take(x, y0, axis=-2) * (1 - ly) + np.take(x, y1, axis=-2) * ly
   return np.take(rows, x0, axis=-1) * (1 - lx) + np.take(rows, x1, axis=-1) * lx
