@@ -18,7 +18,10 @@ changes. Fields (all overridable as ``--config.<field>=<value>``):
   ``use_pi`` (the paper's π in the flow encoding; off = the official code).
 * optimisation: AdamW ``lr``, ``weight_decay``; ``num_epochs`` with a ×0.1 step
   decay at each of ``decay_epochs``; ``clip_norm``; ``encoder_double_update``
-  (reproduces the official optimiser seeing the shared encoder twice; README).
+  (reproduces the official optimiser seeing the shared encoder twice; README);
+  ``warmup_monocular_steps`` / ``warmup_lr`` (not official, 0 = off): train the
+  first steps on the monocular objective alone (``mono_vifi.monocular_losses``),
+  for networks that start from scratch rather than from ImageNet weights.
 * loss: ``lamda`` (depth consistency), ``smoothness_weight``, ``use_affine``.
 * augmentation: ``shared_color_jitter`` (False = per-image draws, as the
   official code with torchvision ≥ 0.8).
@@ -63,6 +66,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.decay_epochs = (15,)
   c.clip_norm = 5.0
   c.encoder_double_update = True
+  c.warmup_monocular_steps = 0  # not official: first steps on the monocular objective only
+  c.warmup_lr = 1e-4  # their learning rate
 
   c.lamda = 0.2
   c.smoothness_weight = 1e-3

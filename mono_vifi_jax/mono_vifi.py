@@ -2,7 +2,9 @@
 
 ``compute_losses`` is the official ``process_batch`` (REFERENCE_NOTES §8) as one
 pure function of the parameters, so ``jax.grad`` of it and everything around
-it compile into one XLA program. The batch is a flat dict (see
+it compile into one XLA program. ``monocular_losses`` is the plain monocular
+(monodepth2) objective on the real target alone, used to warm up networks
+trained from scratch (``config.warmup_monocular_steps``; not official). The batch is a flat dict (see
 ``mono_vifi_jax.data.pipeline`` for how it is produced):
 
 =====================  ====================  ==========================================
@@ -338,3 +340,57 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   outputs = {"disp/0": disp_sf[0], "disp_mf/0": disp_mf[0], "vfi/nt": n_t, "vfi/pt": p_t}
   new_stats = {"encoder": enc_stats, "pose_encoder": pose_stats}
   return loss, (new_stats, terms, outputs)
+
+
+def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
+                     vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
+                     nets: Networks, smoothness_weight: float = 1e-3, train: bool = True,
+                     **unused):
+  """The monodepth2 objective on target t alone: ``base/sf_0`` of ``compute_losses``.
+
+  Not part of the official recipe. Networks trained from scratch (the official
+  ones start from ImageNet weights) learn depth from it in a few hundred steps,
+  while the full objective, whose virtual targets and consistency terms assume a
+  working teacher and depth network, does not (README, "The built-in demo").
+  The calls are the first ones of ``compute_losses``: the pose network on
+  (a−1, a0) and (a0, a1), the encoder and single-frame decoder on a0, the
+  sources c−1 and c+1 reprojected into c0 with auto-masking and smoothness.
+  The teacher is not used; the multi-frame decoder and fusion get no gradient.
+
+  Returns:
+    ``(loss, (new_batch_stats, terms, outputs))`` as ``compute_losses``, with the
+    ``sf_0`` terms, ``loss_base`` and a zero ``loss_dc``.
+  """
+  del vfi_variables, unused
+  c = batch["frames"].astype(jnp.float32)
+  a = batch["frames_aug"].astype(jnp.float32)
+  k, inv_k = intrinsics_4x4(batch["K"])
+  if "inv_K" in batch:
+    inv_k = batch["inv_K"].astype(jnp.float32)
+  pairs = jnp.stack([jnp.concatenate([a[:, 0], a[:, 1]], -1),
+                     jnp.concatenate([a[:, 1], a[:, 2]], -1)])
+  pose_feats, pose_stats = _stacked_calls(
+      nets.pose_encoder, {"params": params["pose_encoder"], "batch_stats": batch_stats["pose_encoder"]},
+      pairs, train=train)
+  axisangle, translation = jax.vmap(lambda f: nets.pose.apply({"params": params["pose"]}, f))(pose_feats)
+  t_prev = geometry.transformation_from_parameters(axisangle[0, :, 0], translation[0, :, 0], True)
+  t_next = geometry.transformation_from_parameters(axisangle[1, :, 0], translation[1, :, 0], False)
+  enc_rngs = (jax.random.split(jax.random.fold_in(rng, DROPOUT_STREAM), 1)
+              if train and nets.backbone.uses_dropout_rng else None)
+  feats, enc_stats = _stacked_calls(
+      nets.encoder, {"params": params["encoder"], "batch_stats": batch_stats["encoder"]},
+      a[None, :, 1], train=train, rngs=enc_rngs)
+  disp = nets.depth.apply({"params": params["depth"]}, _take(feats, 0)).astype(jnp.float32)
+  depth = geometry.disp_to_depth(disp)[1]
+  warped = [geometry.reproject(c[:, 0], depth, k, inv_k, t_prev),
+            geometry.reproject(c[:, 2], depth, k, inv_k, t_next)]
+  loss, parts = losses.base_loss(disp, c[:, 1], warped, [c[:, 0], c[:, 2]],
+                                 jax.random.split(rng, len(BASE_TERMS))[0], None, smoothness_weight)
+  terms = {"base/sf_0": loss, **{f"{part}/sf_0": v for part, v in parts.items()},
+           "loss": loss, "loss_base": loss, "loss_dc": jnp.zeros_like(loss)}
+  outputs = {"disp/0": disp}
+  return loss, ({"encoder": enc_stats, "pose_encoder": pose_stats}, terms, outputs)
+
+
+# The objectives ``train_step.train_step`` can optimise: compute_losses, monocular_losses.
+OBJECTIVES = ("mono_vifi", "monocular")

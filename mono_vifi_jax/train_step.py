@@ -74,6 +74,14 @@ def step_decay_schedule(lr: float, steps_per_epoch: int, decay_epochs: Sequence[
   return schedule
 
 
+def warmup_schedule(main: Callable[[Array], Array], warmup_steps: int,
+                    warmup_lr: float) -> Callable[[Array], Array]:
+  """``warmup_lr`` for the first ``warmup_steps`` steps, then ``main(step)``."""
+  if warmup_steps <= 0:
+    return main
+  return lambda step: jnp.where(step < warmup_steps, jnp.float32(warmup_lr), main(step))
+
+
 def split_params(params: Mapping[str, Any]) -> Tuple[Any, Dict[str, Any]]:
   """(encoder params, the other trained networks' params)."""
   return params["encoder"], {k: v for k, v in params.items() if k != "encoder"}
@@ -103,8 +111,15 @@ def _set_lr(opt_state, lr):
 def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi.Networks,
                tx: optax.GradientTransformation, schedule: Callable[[Array], Array],
                clip_norm: float = 5.0, encoder_double_update: bool = True, lamda: float = 0.2,
-               use_affine: bool = True) -> Tuple[TrainState, Dict[str, Array]]:
+               use_affine: bool = True, objective: str = "mono_vifi",
+               smoothness_weight: float = 1e-3) -> Tuple[TrainState, Dict[str, Array]]:
   """One optimiser step. Pure; bind the keyword arguments and ``jax.jit`` it.
+
+  ``objective`` is one of ``mono_vifi.OBJECTIVES``: ``"mono_vifi"`` (the
+  official one) or ``"monocular"`` (the warm-up). The encoder is updated twice
+  only where the official optimiser would see it twice, i.e. with
+  ``encoder_double_update`` and the Mono-ViFI objective; the monocular
+  objective has one encoder, as monodepth2.
 
   Returns:
     ``(new_state, metrics)`` with every loss term by name, ``grad_norm`` (the
@@ -113,15 +128,19 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   """
   rng = jax.random.fold_in(state.rng, state.step)
 
+  if objective not in mono_vifi.OBJECTIVES:
+    raise ValueError(f"unknown objective {objective!r}; choose one of {sorted(mono_vifi.OBJECTIVES)}")
+  compute = mono_vifi.compute_losses if objective == "mono_vifi" else mono_vifi.monocular_losses
+
   def loss_fn(params):
-    loss, (new_stats, terms, _) = mono_vifi.compute_losses(
+    loss, (new_stats, terms, _) = compute(
         params, state.batch_stats, state.vfi, batch, rng, nets=nets, lamda=lamda,
-        use_affine=use_affine, train=True)
+        use_affine=use_affine, smoothness_weight=smoothness_weight, train=True)
     return loss, (new_stats, terms)
 
   grads, (new_stats, terms) = jax.grad(loss_fn, has_aux=True)(state.params)
   g_enc, g_rest = split_params(grads)
-  copies = 2 if encoder_double_update else 1
+  copies = 2 if encoder_double_update and objective == "mono_vifi" else 1
   # clip_grad_norm_ over the parameter list, in which the encoder appears `copies` times.
   grad_norm = jnp.sqrt(copies * _sq_norm(g_enc) + _sq_norm(g_rest))
   coef = jnp.minimum(1.0, clip_norm / (grad_norm + 1e-6))

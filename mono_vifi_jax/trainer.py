@@ -135,7 +135,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   # Networks, state, mesh.
   nets = build_networks(config)
   tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
-  schedule = ts.step_decay_schedule(config.lr, steps_per_epoch, list(config.decay_epochs))
+  warmup = config.get("warmup_monocular_steps", 0)
+  schedule = ts.warmup_schedule(
+      ts.step_decay_schedule(config.lr, steps_per_epoch, list(config.decay_epochs)), warmup,
+      config.get("warmup_lr", config.lr))
   mesh = ts.make_data_mesh()
   batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
   if config.batch_size % jax.device_count():
@@ -151,27 +154,34 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     state = checkpointer.restore(state)
   start = int(jax.device_get(state.step))
 
-  step_fn = ts.jit_train_step(
+  # One jitted step per objective: the monocular warm-up (if any), then Mono-ViFI.
+  step_fns = {objective: ts.jit_train_step(
       mesh=mesh, nets=nets, tx=tx, schedule=schedule, clip_norm=config.clip_norm,
       encoder_double_update=config.encoder_double_update, lamda=config.lamda,
-      use_affine=config.use_affine)
+      use_affine=config.use_affine, smoothness_weight=config.smoothness_weight,
+      objective=objective) for objective in ("monocular", "mono_vifi")}
+  objective_of = lambda step: "monocular" if step < warmup else "mono_vifi"
 
   writer = metric_writer.MetricWriter(workdir, total_steps, start)
   writer.print(f"training {total_steps} steps ({steps_per_epoch} per epoch, batch "
                f"{config.batch_size}, {config.height}x{config.width}) on {jax.device_count()} "
                f"{jax.devices()[0].platform} device(s); starting at step {start}")
   last: Dict[str, float] = {}
+  if warmup > start:
+    writer.print(f"steps {start}-{min(warmup, total_steps)}: monocular warm-up at lr "
+                 f"{config.get('warmup_lr', config.lr):g} (config.warmup_monocular_steps)")
   metrics = None
-  compiled = None
+  compiled = {}
   try:
     for step, local in zip(range(start, total_steps), pipe.iterate(start, total_steps - start)):
       batch = _global_batch(local, batch_sharding)
-      if compiled is None:
+      objective = objective_of(step)
+      if objective not in compiled:
         t_compile = time.time()
-        compiled = step_fn.lower(state, batch).compile()
-        writer.print(f"compiled the train step in {time.time() - t_compile:.1f} s")
-        ts.host_barrier("train_step_compiled")
-      state, metrics = compiled(state, batch)
+        compiled[objective] = step_fns[objective].lower(state, batch).compile()
+        writer.print(f"compiled the {objective} train step in {time.time() - t_compile:.1f} s")
+        ts.host_barrier(f"train_step_compiled_{objective}")
+      state, metrics = compiled[objective](state, batch)
       done = step + 1
       end_of_epoch = done % steps_per_epoch == 0
       save_now = done % config.checkpoint_every == 0 or end_of_epoch or done == total_steps

@@ -396,3 +396,47 @@ def test_bfloat16_compute_keeps_float32_losses():
   np.testing.assert_allclose(float(loss16), float(loss32), rtol=3e-2)
   for k in ("base/sf_0", "base/mf_0", "svdc/0"):
     np.testing.assert_allclose(float(terms16[k]), float(terms32[k]), rtol=1e-1, atol=1e-4)
+
+
+def test_monocular_objective_is_the_real_target_term():
+  """The warm-up objective equals compute_losses' ``sf_0`` term (the same pose,
+  encoder and decoder calls, each normalised by its own batch statistics), trains
+  no multi-frame network, and updates each running statistic once per call."""
+  params, stats, vfi = sf.split_variables(sf.variables())
+  batch = {k: jnp.asarray(v) for k, v in sf.batch().items()}
+  nets = sf.nets()
+  full = jax.jit(lambda p: mono_vifi.compute_losses(p, stats, vfi, batch, sf.loss_key(),
+                                                    nets=nets, use_affine=False))
+  mono = jax.jit(jax.value_and_grad(
+      lambda p: mono_vifi.monocular_losses(p, stats, vfi, batch, sf.loss_key(), nets=nets),
+      has_aux=True))
+  _, (_, want, _) = full(params)
+  (loss, (new_stats, terms, outputs)), grads = mono(params)
+  for part in ("base", "photometric", "smoothness", "automask_fraction"):
+    assert sf.rel_err(terms[f"{part}/sf_0"], want[f"{part}/sf_0"]) <= TERM_TOL, part
+  assert float(loss) == float(terms["base/sf_0"]) and float(terms["loss_dc"]) == 0.0
+  assert outputs["disp/0"].shape == batch["frames"].shape[:1] + batch["frames"].shape[2:4] + (1,)
+  for name in ("depth_mf", "fusion_module"):
+    assert all(not np.any(g) for g in jax.tree_util.tree_leaves(grads[name])), name
+  for name in ("encoder", "depth", "pose_encoder", "pose"):
+    assert any(np.any(g) for g in jax.tree_util.tree_leaves(grads[name])), name
+  # Running statistics: one encoder call on a0, then the two pose calls in order.
+  m = mono_vifi.BN_MOMENTUM
+  a = batch["frames_aug"]
+
+  def call_stats(module, variables, x):
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, variables["batch_stats"])
+    _, upd = module.apply({"params": variables["params"], "batch_stats": zeros}, x, train=True,
+                          mutable=["batch_stats"])
+    return upd["batch_stats"]
+
+  enc = {"params": params["encoder"], "batch_stats": stats["encoder"]}
+  want_enc = jax.tree_util.tree_map(lambda r, s: (1 - m) * r + s, stats["encoder"],
+                                    call_stats(nets.encoder, enc, a[:, 1]))
+  pose = {"params": params["pose_encoder"], "batch_stats": stats["pose_encoder"]}
+  want_pose = stats["pose_encoder"]
+  for x in (jnp.concatenate([a[:, 0], a[:, 1]], -1), jnp.concatenate([a[:, 1], a[:, 2]], -1)):
+    want_pose = jax.tree_util.tree_map(lambda r, s: (1 - m) * r + s, want_pose,
+                                       call_stats(nets.pose_encoder, pose, x))
+  _assert_trees(new_stats["encoder"], want_enc, STATS_TOL, "encoder statistics")
+  _assert_trees(new_stats["pose_encoder"], want_pose, STATS_TOL, "pose statistics")

@@ -19,6 +19,9 @@ def _tiny_config(tmp_data, total_steps):
   c.height, c.width = 32, 64
   c.batch_size = 2
   c.total_steps = total_steps
+  c.warmup_monocular_steps = 1  # step 1 on the monocular objective, then Mono-ViFI
+  c.warmup_lr = 3e-4
+  c.lr = 1e-4
   c.pretrain_vfi = False
   c.allow_random_vfi = True
   c.log_every = 1
@@ -33,6 +36,8 @@ def data_dir(tmp_path_factory):
 
 
 def test_train_logs_checkpoints_and_resumes_exactly(tmp_path, data_dir):
+  """Two steps straight, or one step, a restart and one more, give the same state;
+  the restart also crosses from the monocular warm-up to the Mono-ViFI objective."""
   straight, _ = trainer.train_and_evaluate(_tiny_config(data_dir, 2), str(tmp_path / "a"))
 
   # The same run interrupted after one step and restarted in its workdir.
@@ -54,6 +59,9 @@ def test_train_logs_checkpoints_and_resumes_exactly(tmp_path, data_dir):
   for name in ("loss", "loss_base", "loss_dc", "base/sf_0", "sadc/pt", "svdc/nt", "grad_norm",
                "learning_rate"):
     assert np.isfinite(rows[-1][name]), name
+  # Step 1 was the warm-up: the real target's terms only, at warmup_lr.
+  assert "base/sf_0" in rows[0] and "base/mf_0" not in rows[0] and "sadc/0" not in rows[0]
+  np.testing.assert_allclose([r["learning_rate"] for r in rows], [3e-4, 1e-4], rtol=1e-6)
   assert os.listdir(tmp_path / "b" / "tensorboard")
   with open(tmp_path / "b" / "config.json") as f:
     assert json.load(f)["height"] == 32
