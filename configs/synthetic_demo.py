@@ -6,9 +6,11 @@ Builds the synthetic world (``mono_vifi_jax.data.synthetic``) if absent,
 pre-trains a small IFRNet on it (``configs/vfi.py:synthetic``), trains
 Mono-ViFI with it as the frozen teacher, and evaluates single- and multi-frame
 depth on the held-out sequences next to two baselines. Deliberate differences
-from the official recipe, for speed: IFRNet-S (not -L) as the training
-teacher (300 pre-training steps), 64×192 inputs, batch 2, lr 1e-3 and a
-350-step schedule, to fit 15 minutes on a 2-core CPU.
+from the official recipe, for a 2-core CPU and 15 minutes: IFRNet-S (not -L) as
+the training teacher (150 pre-training steps), 64×192 inputs, batch 2, and —
+since the networks start from scratch, not from ImageNet weights — 600 warm-up
+steps on the monocular objective alone at lr 1e-3, then 100 steps of the full
+Mono-ViFI objective at the official lr 1e-4 (README, "The built-in demo").
 """
 
 from configs import common
@@ -25,14 +27,15 @@ def get_config(arg=None):
   c.vfi_size = "small"
   c.eval_vfi_size = "small"
   c.pretrain_vfi = True  # train the teacher first when vfi_weights is empty
-  c.pretrain_vfi_steps = 300
-  c.total_steps = 350
+  c.pretrain_vfi_steps = 150  # it does not beat frame averaging in this budget (README)
+  c.warmup_monocular_steps = 600
+  c.warmup_lr = 1e-3
+  c.total_steps = 700
   c.num_epochs = 1
   c.decay_epochs = (1000,)
-  # From scratch and short: a larger rate than the official 1e-4 learns faster
-  # here (400 steps: Abs Rel 0.613 at 1e-3 vs 0.628 at 2e-4).
-  c.lr = 1e-3
+  c.lr = 1e-4
   c.log_every = 10
-  c.checkpoint_every = 100
+  c.checkpoint_every = 250
+  c.eval_every_epochs = 100  # evaluate once, at the end (time)
   c.num_workers = 2
   return c
