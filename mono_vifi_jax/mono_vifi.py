@@ -29,6 +29,7 @@ Depth convention: networks output a sigmoid *disparity* ``disp`` in (0, 1);
 """
 
 import dataclasses
+import functools
 from typing import Any, Dict, Mapping, Tuple
 
 import jax
@@ -193,6 +194,41 @@ TARGETS = ("0", "nt", "pt")  # t, t−½, t+½
 BASE_TERMS = tuple(f"{kind}_{x}" for kind in ("sf", "mf", "affine") for x in TARGETS)
 
 
+def _intrinsics(batch: Batch) -> Tuple[Array, Array]:
+  """(K, K⁻¹) ``[B, 4, 4]``: the batch's host ``inv_K`` when given (numpy's pinv, as the reference)."""
+  k, inv_k = intrinsics_4x4(batch["K"])
+  if "inv_K" in batch:
+    inv_k = batch["inv_K"].astype(jnp.float32)
+  return k, inv_k
+
+
+def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds: Array, *,
+                     train: bool):
+  """Pose calls on the pairs (firsts[i], seconds[i]), the earlier frame first.
+
+  Even calls are backward pairs (inverted: T_target→earlier), odd calls forward
+  ones (T_target→later), as the reference's ``predict_poses``.
+
+  Returns:
+    ``(t_prev [K/2, B, 4, 4], t_next [K/2, B, 4, 4], new pose-encoder statistics)``.
+  """
+  feats, stats = _stacked_calls(
+      nets.pose_encoder, {"params": params["pose_encoder"], "batch_stats": batch_stats["pose_encoder"]},
+      jnp.concatenate([firsts, seconds], -1), train=train)
+  axisangle, translation = jax.vmap(lambda f: nets.pose.apply({"params": params["pose"]}, f))(feats)
+  t_fwd = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], False)
+  t_inv = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], True)
+  return t_inv[0::2], t_fwd[1::2], stats
+
+
+def _base_term(disp, depth, target, src_prev, src_next, pose_prev, pose_next, mask, key, *,
+               k, inv_k, smoothness_weight):
+  """One ``compute_losses_base``: both sources reprojected into the target."""
+  warped = [geometry.reproject(src_prev, depth, k, inv_k, pose_prev),
+            geometry.reproject(src_next, depth, k, inv_k, pose_next)]
+  return losses.base_loss(disp, target, warped, [src_prev, src_next], key, mask, smoothness_weight)
+
+
 def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
                    nets: Networks, lamda: float = 0.2, use_affine: bool = True,
@@ -228,9 +264,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   a = batch["frames_aug"].astype(jnp.float32)
   c_m1, c_0, c_1 = c[:, 0], c[:, 1], c[:, 2]
   a_m1, a_0, a_1 = a[:, 0], a[:, 1], a[:, 2]
-  k, inv_k = intrinsics_4x4(batch["K"])
-  if "inv_K" in batch:  # the data pipeline's, numpy's pinv as the reference
-    inv_k = batch["inv_K"].astype(jnp.float32)
+  k, inv_k = _intrinsics(batch)
   bsz = c.shape[0]
   embt = jnp.full((bsz, 1, 1, 1), EMBT, jnp.float32)
   stack = lambda *xs: jnp.stack(xs)
@@ -245,14 +279,9 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   # 2. Poses, 6 calls, the earlier frame first; backward pairs are inverted.
   firsts = stack(a_m1, a_0, c_m1, n_t, c_m1, p_t)
   seconds = stack(a_0, a_1, n_t, c_1, p_t, c_1)
-  pose_feats, pose_stats = _stacked_calls(
-      nets.pose_encoder, {"params": params["pose_encoder"], "batch_stats": batch_stats["pose_encoder"]},
-      jnp.concatenate([firsts, seconds], -1), train=train)
-  axisangle, translation = jax.vmap(lambda f: nets.pose.apply({"params": params["pose"]}, f))(pose_feats)
-  t_fwd = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], False)
-  t_inv = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], True)
-  t_prev = t_inv[jnp.array([0, 2, 4])]  # T_t→−1 for t = 0, nt, pt
-  t_next = t_fwd[jnp.array([1, 3, 5])]  # T_t→+1
+  # t_prev: T_t→−1 and t_next: T_t→+1 for t = 0, nt, pt.
+  t_prev, t_next, pose_stats = _pose_transforms(nets, params, batch_stats, firsts, seconds,
+                                                train=train)
 
   # 3. The shared encoder, 8 calls in the reference's order.
   enc_inputs = [a_0, n_t, p_t, a_m1, a_1]
@@ -304,12 +333,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     depths.append(depth_sf[3:])
   n_base = len(targets)
 
-  def base(disp, depth, target, src_prev, src_next, pose_prev, pose_next, mask, key):
-    warped = [geometry.reproject(src_prev, depth, k, inv_k, pose_prev),
-              geometry.reproject(src_next, depth, k, inv_k, pose_next)]
-    return losses.base_loss(disp, target, warped, [src_prev, src_next], key, mask,
-                            smoothness_weight)
-
+  base = functools.partial(_base_term, k=k, inv_k=inv_k, smoothness_weight=smoothness_weight)
   base_values, base_parts = jax.vmap(base)(
       jnp.concatenate(disps), jnp.concatenate(depths), jnp.stack(targets),
       jnp.stack([s[0] for s in srcs]), jnp.stack([s[1] for s in srcs]),
@@ -364,17 +388,10 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   del vfi_variables, unused
   c = batch["frames"].astype(jnp.float32)
   a = batch["frames_aug"].astype(jnp.float32)
-  k, inv_k = intrinsics_4x4(batch["K"])
-  if "inv_K" in batch:
-    inv_k = batch["inv_K"].astype(jnp.float32)
-  pairs = jnp.stack([jnp.concatenate([a[:, 0], a[:, 1]], -1),
-                     jnp.concatenate([a[:, 1], a[:, 2]], -1)])
-  pose_feats, pose_stats = _stacked_calls(
-      nets.pose_encoder, {"params": params["pose_encoder"], "batch_stats": batch_stats["pose_encoder"]},
-      pairs, train=train)
-  axisangle, translation = jax.vmap(lambda f: nets.pose.apply({"params": params["pose"]}, f))(pose_feats)
-  t_prev = geometry.transformation_from_parameters(axisangle[0, :, 0], translation[0, :, 0], True)
-  t_next = geometry.transformation_from_parameters(axisangle[1, :, 0], translation[1, :, 0], False)
+  k, inv_k = _intrinsics(batch)
+  t_prev, t_next, pose_stats = _pose_transforms(
+      nets, params, batch_stats, jnp.stack([a[:, 0], a[:, 1]]), jnp.stack([a[:, 1], a[:, 2]]),
+      train=train)
   enc_rngs = (jax.random.split(jax.random.fold_in(rng, DROPOUT_STREAM), 1)
               if train and nets.backbone.uses_dropout_rng else None)
   feats, enc_stats = _stacked_calls(
@@ -382,15 +399,14 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       a[None, :, 1], train=train, rngs=enc_rngs)
   disp = nets.depth.apply({"params": params["depth"]}, _take(feats, 0)).astype(jnp.float32)
   depth = geometry.disp_to_depth(disp)[1]
-  warped = [geometry.reproject(c[:, 0], depth, k, inv_k, t_prev),
-            geometry.reproject(c[:, 2], depth, k, inv_k, t_next)]
-  loss, parts = losses.base_loss(disp, c[:, 1], warped, [c[:, 0], c[:, 2]],
-                                 jax.random.split(rng, len(BASE_TERMS))[0], None, smoothness_weight)
+  loss, parts = _base_term(disp, depth, c[:, 1], c[:, 0], c[:, 2], t_prev[0], t_next[0], None,
+                           jax.random.split(rng, len(BASE_TERMS))[0], k=k, inv_k=inv_k,
+                           smoothness_weight=smoothness_weight)
   terms = {"base/sf_0": loss, **{f"{part}/sf_0": v for part, v in parts.items()},
            "loss": loss, "loss_base": loss, "loss_dc": jnp.zeros_like(loss)}
   outputs = {"disp/0": disp}
   return loss, ({"encoder": enc_stats, "pose_encoder": pose_stats}, terms, outputs)
 
 
-# The objectives ``train_step.train_step`` can optimise: compute_losses, monocular_losses.
-OBJECTIVES = ("mono_vifi", "monocular")
+# The objectives ``train_step.train_step`` can optimise, by name: the function of this module.
+OBJECTIVES = {"mono_vifi": "compute_losses", "monocular": "monocular_losses"}

@@ -130,7 +130,7 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
 
   if objective not in mono_vifi.OBJECTIVES:
     raise ValueError(f"unknown objective {objective!r}; choose one of {sorted(mono_vifi.OBJECTIVES)}")
-  compute = mono_vifi.compute_losses if objective == "mono_vifi" else mono_vifi.monocular_losses
+  compute = getattr(mono_vifi, mono_vifi.OBJECTIVES[objective])  # looked up per call
 
   def loss_fn(params):
     loss, (new_stats, terms, _) = compute(
