@@ -21,7 +21,10 @@ changes. Fields (all overridable as ``--config.<field>=<value>``):
   (reproduces the official optimiser seeing the shared encoder twice; README);
   ``warmup_monocular_steps`` / ``warmup_lr`` (not official, 0 = off): train the
   first steps on the monocular objective alone (``mono_vifi.monocular_losses``),
-  for networks that start from scratch rather than from ImageNet weights.
+  for networks that start from scratch rather than from ImageNet weights;
+  ``warmup_init_multi_from_single`` (not official): at the end of that warm-up,
+  start the multi-frame decoder and fusion as a copy of the single-frame model
+  (``mono_vifi.multi_from_single``).
 * loss: ``lamda`` (depth consistency), ``smoothness_weight``, ``use_affine``.
 * augmentation: ``shared_color_jitter`` (False = per-image draws, as the
   official code with torchvision ≥ 0.8).
@@ -68,6 +71,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.encoder_double_update = True
   c.warmup_monocular_steps = 0  # not official: first steps on the monocular objective only
   c.warmup_lr = 1e-4  # their learning rate
+  c.warmup_init_multi_from_single = False  # not official: multi-frame model = single-frame at the switch
 
   c.lamda = 0.2
   c.smoothness_weight = 1e-3

@@ -30,6 +30,7 @@ def get_config(arg=None):
   c.pretrain_vfi_steps = 150  # it does not beat frame averaging in this budget (README)
   c.warmup_monocular_steps = 600
   c.warmup_lr = 1e-3
+  c.warmup_init_multi_from_single = True
   c.total_steps = 700
   c.num_epochs = 1
   c.decay_epochs = (1000,)

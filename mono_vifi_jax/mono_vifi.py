@@ -410,3 +410,38 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 
 # The objectives ``train_step.train_step`` can optimise, by name: the function of this module.
 OBJECTIVES = {"mono_vifi": "compute_losses", "monocular": "monocular_losses"}
+
+
+def multi_from_single(params: Mapping[str, Any]) -> Dict[str, Any]:
+  """Params whose multi-frame model starts as a copy of the single-frame one.
+
+  Not part of the official recipe (``config.warmup_init_multi_from_single``):
+  after a monocular warm-up the multi-frame decoder and fusion are still at
+  their initialisation, and from the first Mono-ViFI step the SVDC term pulls
+  the trained single-frame depth towards that untrained prediction. Here
+  ``depth_mf`` becomes a copy of ``depth``, and each level's fusion 1×1 conv
+  (input channels ``[f_centre (C), emb(0) (42), mixed neighbours (C + 42)]``)
+  passes ``f_centre`` through: identity on the first C input channels, zero on
+  the rest, zero bias. The ELU that follows is the identity on features ≥ 0,
+  so for encoders whose features end in a ReLU (ResNet) the multi-frame
+  disparity equals the single-frame one; the neighbour channels get gradients
+  from the first step on. Other entries are returned unchanged.
+
+  Args:
+    params: the train state's params (``depth``, ``depth_mf``, ``fusion_module``, ...).
+
+  Returns:
+    A new params dict.
+  """
+  out = dict(params)
+  out["depth_mf"] = jax.tree_util.tree_map(jnp.array, params["depth"])
+  convs = {}
+  for name, level in params["fusion_module"]["fusion_conv"].items():
+    kernel = level["conv"]["conv"]["kernel"]  # [1, 1, 2(C + 42), C]
+    c_out = kernel.shape[-1]
+    identity = jnp.zeros(kernel.shape, kernel.dtype).at[0, 0, :c_out, :].set(
+        jnp.eye(c_out, dtype=kernel.dtype))
+    convs[name] = {"conv": {"conv": {"kernel": identity,
+                                     "bias": jnp.zeros_like(level["conv"]["conv"]["bias"])}}}
+  out["fusion_module"] = {**params["fusion_module"], "fusion_conv": convs}
+  return out

@@ -176,6 +176,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     for step, local in zip(range(start, total_steps), pipe.iterate(start, total_steps - start)):
       batch = _global_batch(local, batch_sharding)
       objective = objective_of(step)
+      if step == warmup > 0 and config.get("warmup_init_multi_from_single", False):
+        state = ts.replicate(jax.device_get(
+            state.replace(params=mono_vifi.multi_from_single(state.params))), mesh)
+        writer.print(f"step {step}: the multi-frame decoder and fusion start as the single-frame "
+                     "model (config.warmup_init_multi_from_single)")
       if objective not in compiled:
         t_compile = time.time()
         compiled[objective] = step_fns[objective].lower(state, batch).compile()

@@ -398,6 +398,38 @@ def test_bfloat16_compute_keeps_float32_losses():
     np.testing.assert_allclose(float(terms16[k]), float(terms32[k]), rtol=1e-1, atol=1e-4)
 
 
+@functools.lru_cache(maxsize=None)
+def _forward_without_affine():
+  """``compute_losses`` on the fixtures' batch (no affine branch), jitted once per process."""
+  _, stats, vfi = sf.split_variables(sf.variables())
+  batch = {k: jnp.asarray(v) for k, v in sf.batch().items()}
+  return jax.jit(lambda p: mono_vifi.compute_losses(p, stats, vfi, batch, sf.loss_key(),
+                                                    nets=sf.nets(), use_affine=False))
+
+
+def test_multi_from_single_makes_the_multi_frame_model_a_copy():
+  """After ``multi_from_single`` the multi-frame disparity equals the single-frame
+  one for every target (ResNet features are ReLU outputs, so the fusion's ELU
+  passes them), the SVDC terms vanish, and only depth_mf and fusion change."""
+  params = sf.split_variables(sf.variables())[0]
+  new = mono_vifi.multi_from_single(params)
+  for name in set(params) - {"depth_mf", "fusion_module"}:
+    _assert_trees(new[name], params[name], 0.0, name)
+  _assert_trees(new["depth_mf"], params["depth"], 0.0, "depth_mf")
+  kernel = new["fusion_module"]["fusion_conv"]["0"]["conv"]["conv"]["kernel"]
+  c = kernel.shape[-1]
+  np.testing.assert_array_equal(kernel[0, 0, :c], np.eye(c))
+  assert not np.any(kernel[0, 0, c:])
+  forward = _forward_without_affine()
+  _, (_, before, out_before) = forward(params)
+  _, (_, after, out_after) = forward(new)
+  assert min(float(before[f"svdc/{x}"]) for x in mono_vifi.TARGETS) > 1e-4
+  for x in mono_vifi.TARGETS:
+    assert abs(float(after[f"svdc/{x}"])) < 1e-9, x
+    assert sf.rel_err(after[f"base/sf_{x}"], before[f"base/sf_{x}"]) <= TERM_TOL, x
+  np.testing.assert_allclose(out_after["disp_mf/0"], out_after["disp/0"], rtol=1e-6, atol=1e-7)
+
+
 def test_monocular_objective_is_the_real_target_term():
   """The warm-up objective equals compute_losses' ``sf_0`` term (the same pose,
   encoder and decoder calls, each normalised by its own batch statistics), trains
@@ -405,8 +437,7 @@ def test_monocular_objective_is_the_real_target_term():
   params, stats, vfi = sf.split_variables(sf.variables())
   batch = {k: jnp.asarray(v) for k, v in sf.batch().items()}
   nets = sf.nets()
-  full = jax.jit(lambda p: mono_vifi.compute_losses(p, stats, vfi, batch, sf.loss_key(),
-                                                    nets=nets, use_affine=False))
+  full = _forward_without_affine()
   mono = jax.jit(jax.value_and_grad(
       lambda p: mono_vifi.monocular_losses(p, stats, vfi, batch, sf.loss_key(), nets=nets),
       has_aux=True))

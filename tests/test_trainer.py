@@ -62,6 +62,9 @@ def test_train_logs_checkpoints_and_resumes_exactly(tmp_path, data_dir):
   # Step 1 was the warm-up: the real target's terms only, at warmup_lr.
   assert "base/sf_0" in rows[0] and "base/mf_0" not in rows[0] and "sadc/0" not in rows[0]
   np.testing.assert_allclose([r["learning_rate"] for r in rows], [3e-4, 1e-4], rtol=1e-6)
+  # Step 2 began with the multi-frame model copied from the single-frame one (the
+  # demo's warmup_init_multi_from_single), so single and multi-frame depth agreed.
+  assert max(rows[1][f"svdc/{x}"] for x in ("0", "nt", "pt")) < 1e-9
   assert os.listdir(tmp_path / "b" / "tensorboard")
   with open(tmp_path / "b" / "config.json") as f:
     assert json.load(f)["height"] == 32
