@@ -22,6 +22,8 @@ changes. Fields (all overridable as ``--config.<field>=<value>``):
   ``warmup_monocular_steps`` / ``warmup_lr`` (not official, 0 = off): train the
   first steps on the monocular objective alone (``mono_vifi.monocular_losses``),
   for networks that start from scratch rather than from ImageNet weights;
+  ``warmup_depth_lr_scale`` (not official, 1 = off): the depth decoder's
+  learning rate during that warm-up, as a multiple of ``warmup_lr``;
   ``warmup_init_multi_from_single`` (not official): at the end of that warm-up,
   start the multi-frame decoder and fusion as a copy of the single-frame model
   (``mono_vifi.multi_from_single``).
@@ -71,6 +73,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.encoder_double_update = True
   c.warmup_monocular_steps = 0  # not official: first steps on the monocular objective only
   c.warmup_lr = 1e-4  # their learning rate
+  c.warmup_depth_lr_scale = 1.0  # not official: the depth decoder's warm-up lr = this × warmup_lr
   c.warmup_init_multi_from_single = False  # not official: multi-frame model = single-frame at the switch
 
   c.lamda = 0.2

@@ -9,7 +9,8 @@ depth on the held-out sequences next to two baselines. Deliberate differences
 from the official recipe, for a 2-core CPU and 15 minutes: IFRNet-S (not -L) as
 the training teacher (150 pre-training steps), 64×192 inputs, batch 2, and —
 since the networks start from scratch, not from ImageNet weights — 600 warm-up
-steps on the monocular objective alone at lr 1e-3, then — with the multi-frame
+steps on the monocular objective alone at lr 1e-3 (the depth decoder at 1e-4),
+then — with the multi-frame
 model started as a copy of the single-frame one — 100 steps of the full
 Mono-ViFI objective at the official lr 1e-4 (README, "The built-in demo").
 """
@@ -31,6 +32,7 @@ def get_config(arg=None):
   c.pretrain_vfi_steps = 150  # it does not beat frame averaging in this budget (README)
   c.warmup_monocular_steps = 600
   c.warmup_lr = 1e-3
+  c.warmup_depth_lr_scale = 0.1  # the unnormalised decoder at 1e-4 (README: the sigmoid saturates)
   c.warmup_init_multi_from_single = True
   c.total_steps = 700
   c.num_epochs = 1

@@ -112,14 +112,18 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
                tx: optax.GradientTransformation, schedule: Callable[[Array], Array],
                clip_norm: float = 5.0, encoder_double_update: bool = True, lamda: float = 0.2,
                use_affine: bool = True, objective: str = "mono_vifi",
-               smoothness_weight: float = 1e-3) -> Tuple[TrainState, Dict[str, Array]]:
+               smoothness_weight: float = 1e-3,
+               lr_scales: Optional[Mapping[str, float]] = None) -> Tuple[TrainState, Dict[str, Array]]:
   """One optimiser step. Pure; bind the keyword arguments and ``jax.jit`` it.
 
   ``objective`` is one of ``mono_vifi.OBJECTIVES``: ``"mono_vifi"`` (the
   official one) or ``"monocular"`` (the warm-up). The encoder is updated twice
   only where the official optimiser would see it twice, i.e. with
   ``encoder_double_update`` and the Mono-ViFI objective; the monocular
-  objective has one encoder, as monodepth2.
+  objective has one encoder, as monodepth2. ``lr_scales`` maps the name of a
+  non-encoder network (``"depth"``, ``"pose"``, ...) to a multiplier of its
+  AdamW update, weight decay included, i.e. of its learning rate (the demo's
+  warm-up uses it for the depth decoder; not official).
 
   Returns:
     ``(new_state, metrics)`` with every loss term by name, ``grad_norm`` (the
@@ -151,6 +155,8 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   p_enc, p_rest = split_params(state.params)
   opt_rest = _set_lr(state.opt_state["rest"], lr)
   upd_rest, opt_rest = tx.update(g_rest, opt_rest, p_rest)
+  for name, scale in (lr_scales or {}).items():  # a per-network learning-rate multiplier
+    upd_rest[name] = jax.tree_util.tree_map(lambda u, s=scale: u * s, upd_rest[name])
   new_rest = optax.apply_updates(p_rest, upd_rest)
   opt_enc = _set_lr(state.opt_state["encoder"], lr)
   # Parameters the encoder's forward never reads (Lite-Mono's unused norms) have

@@ -159,7 +159,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       mesh=mesh, nets=nets, tx=tx, schedule=schedule, clip_norm=config.clip_norm,
       encoder_double_update=config.encoder_double_update, lamda=config.lamda,
       use_affine=config.use_affine, smoothness_weight=config.smoothness_weight,
-      objective=objective) for objective in ("monocular", "mono_vifi")}
+      objective=objective,
+      lr_scales=({"depth": config.warmup_depth_lr_scale}
+                 if objective == "monocular" and config.get("warmup_depth_lr_scale", 1.0) != 1.0
+                 else None)) for objective in ("monocular", "mono_vifi")}
   objective_of = lambda step: "monocular" if step < warmup else "mono_vifi"
 
   writer = metric_writer.MetricWriter(workdir, total_steps, start)
@@ -169,7 +172,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   last: Dict[str, float] = {}
   if warmup > start:
     writer.print(f"steps {start}-{min(warmup, total_steps)}: monocular warm-up at lr "
-                 f"{config.get('warmup_lr', config.lr):g} (config.warmup_monocular_steps)")
+                 f"{config.get('warmup_lr', config.lr):g} (config.warmup_monocular_steps), depth "
+                 f"decoder at {config.get('warmup_depth_lr_scale', 1.0):g}x that rate")
   metrics = None
   compiled = {}
   try:

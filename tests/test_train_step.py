@@ -184,6 +184,30 @@ def test_double_update_differs_from_single(monkeypatch):
   assert diff > 1e-2
 
 
+def test_lr_scales_multiply_one_networks_update(monkeypatch):
+  """``lr_scales={"depth": s}`` (the warm-up's ``warmup_depth_lr_scale``) scales
+  that network's AdamW update, weight decay included, by s; the rest is unchanged."""
+  monkeypatch.setattr(mono_vifi, "compute_losses", _toy_compute_losses)
+  tx = train_step.make_optimizer(lr=TOY_LR)
+  start = jax.device_get(_toy_variables())
+  moved = {}
+  for scales in (None, {"depth": 0.25}):
+    state = train_step.create_train_state(jax.tree_util.tree_map(jnp.array, start),
+                                          jax.random.PRNGKey(5), tx)
+    step = train_step.jit_train_step(nets=None, tx=tx, schedule=lambda s: jnp.float32(TOY_LR),
+                                     clip_norm=TOY_CLIP, lr_scales=scales)
+    state, _ = step(state, {"scale": jnp.float32(1.0)})
+    moved[scales is None] = jax.tree_util.tree_map(
+        np.subtract, jax.device_get(state.params), {k: v["params"] for k, v in start.items()
+                                                    if k != "vfi"})
+  full, scaled = moved[True], moved[False]
+  assert np.max(np.abs(full["depth"]["w"])) > 1e-2
+  np.testing.assert_allclose(scaled["depth"]["w"], 0.25 * full["depth"]["w"], rtol=1e-5)
+  for name in set(full) - {"depth"}:
+    for a, b in zip(jax.tree_util.tree_leaves(scaled[name]), jax.tree_util.tree_leaves(full[name])):
+      np.testing.assert_array_equal(a, b)
+
+
 # ---------------------------------------------------------------------------
 # (b) The schedule.
 # ---------------------------------------------------------------------------
