@@ -136,6 +136,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   nets = build_networks(config)
   tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
   warmup = config.get("warmup_monocular_steps", 0)
+  depth_lr_scale = config.get("warmup_depth_lr_scale", 1.0)
   schedule = ts.warmup_schedule(
       ts.step_decay_schedule(config.lr, steps_per_epoch, list(config.decay_epochs)), warmup,
       config.get("warmup_lr", config.lr))
@@ -160,8 +161,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       encoder_double_update=config.encoder_double_update, lamda=config.lamda,
       use_affine=config.use_affine, smoothness_weight=config.smoothness_weight,
       objective=objective,
-      lr_scales=({"depth": config.warmup_depth_lr_scale}
-                 if objective == "monocular" and config.get("warmup_depth_lr_scale", 1.0) != 1.0
+      lr_scales=({"depth": depth_lr_scale} if objective == "monocular" and depth_lr_scale != 1.0
                  else None)) for objective in ("monocular", "mono_vifi")}
   objective_of = lambda step: "monocular" if step < warmup else "mono_vifi"
 
@@ -173,7 +173,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   if warmup > start:
     writer.print(f"steps {start}-{min(warmup, total_steps)}: monocular warm-up at lr "
                  f"{config.get('warmup_lr', config.lr):g} (config.warmup_monocular_steps), depth "
-                 f"decoder at {config.get('warmup_depth_lr_scale', 1.0):g}x that rate")
+                 f"decoder at {depth_lr_scale:g}x that rate")
   metrics = None
   compiled = {}
   try:
