@@ -37,28 +37,39 @@ def peak_memory_bytes():
   return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024, "host peak RSS"
 
 
-def main(argv):
-  del argv
-  import jax  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
-  from mono_vifi_jax import trainer  # pylint: disable=import-outside-toplevel
-  from mono_vifi_jax.data import fake  # pylint: disable=import-outside-toplevel
+def compile_step(config):
+  """The fused train step for ``config`` on a fixed random batch, compiled.
 
-  config = _CONFIG.value
+  Returns ``(compiled, state, batch, compile_seconds)``; ``compiled(state,
+  batch)`` returns ``(state, metrics)`` and donates the state.
+  """
+  # pylint: disable=import-outside-toplevel
+  import jax
+  from mono_vifi_jax import train_step as ts
+  from mono_vifi_jax import trainer
+  from mono_vifi_jax.data import fake
+
   nets = trainer.build_networks(config)
   tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
-  mesh = ts.make_data_mesh()
   state = ts.create_train_state(nets.init(jax.random.PRNGKey(0), config.height, config.width),
                                 jax.random.PRNGKey(1), tx)
-  step = ts.jit_train_step(mesh=mesh, nets=nets, tx=tx,
+  step = ts.jit_train_step(mesh=ts.make_data_mesh(), nets=nets, tx=tx,
                            schedule=ts.step_decay_schedule(config.lr, 1000, [15]),
                            encoder_double_update=config.encoder_double_update,
                            use_affine=config.use_affine, lamda=config.lamda)
   batch = fake.random_batch(config.height, config.width, config.batch_size)
   t0 = time.time()
   compiled = step.lower(state, batch).compile()
-  compile_s = time.time() - t0
+  return compiled, state, batch, time.time() - t0
+
+
+def main(argv):
+  del argv
+  import jax  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  config = _CONFIG.value
+  compiled, state, batch, compile_s = compile_step(config)
   state, metrics = compiled(state, batch)
   jax.block_until_ready(metrics)
   times = []

@@ -175,11 +175,11 @@ def random_inputs(height: int, width: int, batch_size: int, seed: int):
   inputs["Rc"] = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).expand(b, 3, 3).clone()
   inputs["angle"] = torch.full((b, 1), angle)
   bw, bh = int(0.8 * w), int(0.8 * h)
-  inputs["box"] = torch.tensor([[(w - bw) // 2, (h - bh) // 2, bw, bh]] * b)
+  x0, y0 = (w - bw) // 2, (h - bh) // 2
+  inputs["box"] = torch.tensor([[x0, y0, bw, bh]] * b)
   inputs["ratio_local"] = torch.full((b, 1), 0.8)
   inputs["valid_mask_rec"] = torch.ones(b, 1, h, w)
   # The restored affine depth is zero outside the crop box: mask it out there.
-  x0, y0 = (w - bw) // 2, (h - bh) // 2
   inputs["valid_mask_cons"] = torch.zeros(b, 1, h, w)
   inputs["valid_mask_cons"][:, :, y0 + 4:y0 + bh - 4, x0 + 4:x0 + bw - 4] = 1.0
   return inputs
@@ -192,23 +192,12 @@ def our_step(height: int, width: int, batch_size: int):
   if root not in sys.path:
     sys.path.insert(0, root)
   import jax
+  import benchmark
   from configs import depth as depth_configs
-  from mono_vifi_jax import train_step as ts
-  from mono_vifi_jax import trainer
-  from mono_vifi_jax.data import fake
   config = depth_configs.get_config("ResNet18_KITTI_MR")
   with config.unlocked():
     config.height, config.width, config.batch_size = height, width, batch_size
-  nets = trainer.build_networks(config)
-  tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
-  state = ts.create_train_state(nets.init(jax.random.PRNGKey(0), height, width),
-                                jax.random.PRNGKey(1), tx)
-  step = ts.jit_train_step(mesh=ts.make_data_mesh(), nets=nets, tx=tx,
-                           schedule=ts.step_decay_schedule(config.lr, 1000, [15]),
-                           encoder_double_update=config.encoder_double_update,
-                           use_affine=config.use_affine, lamda=config.lamda)
-  batch = fake.random_batch(height, width, batch_size)
-  compiled = step.lower(state, batch).compile()
+  compiled, state, batch, _ = benchmark.compile_step(config)
   holder = [state]
 
   def run():
