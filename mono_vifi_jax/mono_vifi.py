@@ -383,7 +383,11 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 
   Returns:
     ``(loss, (new_batch_stats, terms, outputs))`` as ``compute_losses``, with the
-    ``sf_0`` terms, ``loss_base`` and a zero ``loss_dc``.
+    ``sf_0`` terms, ``loss_base``, a zero ``loss_dc`` and
+    ``pose/abs_translation_{x,y,z}``: the batch mean of |t| of the target→next
+    transform (camera axes x right, y down, z forward). In the demo's warm-ups
+    that learned depth, z ends far above x and y; in those that did not, the
+    pose network had learned sideways motion (README, "The built-in demo").
   """
   del vfi_variables, unused
   c = batch["frames"].astype(jnp.float32)
@@ -402,7 +406,10 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   loss, parts = _base_term(disp, depth, c[:, 1], c[:, 0], c[:, 2], t_prev[0], t_next[0], None,
                            jax.random.split(rng, len(BASE_TERMS))[0], k=k, inv_k=inv_k,
                            smoothness_weight=smoothness_weight)
+  # A health check of the pose network: mean |translation| (target -> next) per axis.
+  abs_t = jnp.mean(jnp.abs(t_next[0][:, :3, 3]), axis=0)
   terms = {"base/sf_0": loss, **{f"{part}/sf_0": v for part, v in parts.items()},
+           **{f"pose/abs_translation_{axis}": abs_t[i] for i, axis in enumerate("xyz")},
            "loss": loss, "loss_base": loss, "loss_dc": jnp.zeros_like(loss)}
   outputs = {"disp/0": disp}
   return loss, ({"encoder": enc_stats, "pose_encoder": pose_stats}, terms, outputs)

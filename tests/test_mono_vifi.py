@@ -446,6 +446,13 @@ def test_monocular_objective_is_the_real_target_term():
   for part in ("base", "photometric", "smoothness", "automask_fraction"):
     assert sf.rel_err(terms[f"{part}/sf_0"], want[f"{part}/sf_0"]) <= TERM_TOL, part
   assert float(loss) == float(terms["base/sf_0"]) and float(terms["loss_dc"]) == 0.0
+  a = batch["frames_aug"]
+  t_next = mono_vifi._pose_transforms(  # pylint: disable=protected-access
+      nets, params, stats, jnp.stack([a[:, 0], a[:, 1]]), jnp.stack([a[:, 1], a[:, 2]]),
+      train=True)[1]
+  for i, axis in enumerate("xyz"):  # the pose health metric: mean |t| of target -> next
+    assert sf.rel_err(terms[f"pose/abs_translation_{axis}"],
+                      np.mean(np.abs(np.asarray(t_next)[0][:, i, 3]))) <= TERM_TOL, axis
   assert outputs["disp/0"].shape == batch["frames"].shape[:1] + batch["frames"].shape[2:4] + (1,)
   for name in ("depth_mf", "fusion_module"):
     assert all(not np.any(g) for g in jax.tree_util.tree_leaves(grads[name])), name
