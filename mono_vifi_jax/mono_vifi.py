@@ -385,9 +385,9 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     ``(loss, (new_batch_stats, terms, outputs))`` as ``compute_losses``, with the
     ``sf_0`` terms, ``loss_base``, a zero ``loss_dc`` and
     ``pose/abs_translation_{x,y,z}``: the batch mean of |t| of the target→next
-    transform (camera axes x right, y down, z forward). In the demo's warm-ups
-    that learned depth, z ends far above x and y; in those that did not, the
-    pose network had learned sideways motion (README, "The built-in demo").
+    transform (camera axes x right, y down, z forward). For a camera driving
+    forward z should dominate; in the demo's failed warm-ups x and y grew as
+    large as z (README, "The built-in demo").
   """
   del vfi_variables, unused
   c = batch["frames"].astype(jnp.float32)

@@ -460,7 +460,6 @@ def test_monocular_objective_is_the_real_target_term():
     assert any(np.any(g) for g in jax.tree_util.tree_leaves(grads[name])), name
   # Running statistics: one encoder call on a0, then the two pose calls in order.
   m = mono_vifi.BN_MOMENTUM
-  a = batch["frames_aug"]
 
   def call_stats(module, variables, x):
     zeros = jax.tree_util.tree_map(jnp.zeros_like, variables["batch_stats"])
