@@ -27,6 +27,9 @@ changes. Fields (all overridable as ``--config.<field>=<value>``):
   ``warmup_init_multi_from_single`` (not official): at the end of that warm-up,
   start the multi-frame decoder and fusion as a copy of the single-frame model
   (``mono_vifi.multi_from_single``).
+  ``init_pose_translation`` (not official, empty = off): a fresh pose decoder
+  starts as this constant motion (``models.pose.constant_motion_params``), a
+  prior for from-scratch runs.
 * loss: ``lamda`` (depth consistency), ``smoothness_weight``, ``use_affine``.
 * augmentation: ``shared_color_jitter`` (False = per-image draws, as the
   official code with torchvision ≥ 0.8).
@@ -75,6 +78,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.warmup_lr = 1e-4  # their learning rate
   c.warmup_depth_lr_scale = 1.0  # not official: the depth decoder's warm-up lr = this × warmup_lr
   c.warmup_init_multi_from_single = False  # not official: multi-frame model = single-frame at the switch
+  c.init_pose_translation = ()  # not official: (tx, ty, tz), a fresh pose decoder's constant motion
 
   c.lamda = 0.2
   c.smoothness_weight = 1e-3

@@ -34,6 +34,7 @@ def get_config(arg=None):
   c.warmup_lr = 1e-3
   c.warmup_depth_lr_scale = 0.1  # the unnormalised decoder at 1e-4 (README: the sigmoid saturates)
   c.warmup_init_multi_from_single = True
+  c.init_pose_translation = (0.0, 0.0, -0.02)  # start from forward motion (README: 3 of 4 seeds failed without)
   c.total_steps = 700
   c.num_epochs = 1
   c.decay_epochs = (1000,)

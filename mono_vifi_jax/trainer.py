@@ -24,6 +24,7 @@ from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import metric_writer, mono_vifi, pretrained_io
 from mono_vifi_jax import train_step as ts
 from mono_vifi_jax.data import pipeline as data_pipeline
+from mono_vifi_jax.models import pose as pose_lib
 
 
 # ---------------------------------------------------------------------------
@@ -75,8 +76,19 @@ def load_vfi(config: ml_collections.ConfigDict, nets: mono_vifi.Networks, fresh:
 
 
 def initial_variables(config: ml_collections.ConfigDict, nets: mono_vifi.Networks, rng):
-  """Fresh variables, overwritten by ``config.init_weights`` (any subset of the networks)."""
+  """Fresh variables, overwritten by ``config.init_weights`` (any subset of the networks).
+
+  ``config.init_pose_translation`` (when set) starts the pose decoder from that
+  constant motion (``models.pose.constant_motion_params``) before the weights
+  are loaded, so loaded pose weights win.
+  """
+  prior = tuple(config.get("init_pose_translation", ()))
+  if prior and len(prior) != 3:
+    raise ValueError(f"config.init_pose_translation must be empty or (tx, ty, tz), got {prior!r}")
   variables = nets.init(rng, config.height, config.width)
+  if prior:
+    pose = variables["pose"]
+    variables["pose"] = {**pose, "params": pose_lib.constant_motion_params(pose["params"], prior)}
   if config.init_weights:
     loaded, _ = pretrained_io.load_pretrained(config.init_weights)
     for name, value in loaded.items():

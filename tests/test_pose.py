@@ -16,8 +16,9 @@ from torch_modules import TPoseDecoder, assert_state_dict_equal, state_dict_np
 from torch_ref import max_rel_err, to_nhwc, torch
 
 from mono_vifi_jax import geometry, weights
+from mono_vifi_jax.data import synthetic
 from mono_vifi_jax.models import pretrained
-from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
+from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder, constant_motion_params
 from mono_vifi_jax.models.resnet import ResNetEncoder
 
 B, H, W = 2, 64, 192
@@ -124,3 +125,33 @@ def test_pose_pipeline_gives_inverse_transforms():
   assert float(jnp.max(jnp.abs(fwd - jnp.eye(4)))) > 1e-3
   np.testing.assert_allclose(np.asarray(fwd @ inv), np.broadcast_to(np.eye(4), (B, 4, 4)),
                              atol=1e-5)
+
+
+def test_constant_motion_params_give_that_motion_for_any_input():
+  variables = PoseDecoder().init(jax.random.PRNGKey(0), jnp.zeros((1, 2, 6, 512)))
+  translation = (0.003, -0.001, -0.02)
+  params = constant_motion_params(variables["params"], translation)
+  for name in ("net.0", "net.1", "net.2"):  # only the last conv changes
+    for leaf in ("kernel", "bias"):
+      np.testing.assert_array_equal(params[name][leaf], variables["params"][name][leaf])
+  assert np.any(variables["params"]["net.3"]["kernel"] != 0)  # the input is not modified
+  feats = jax.random.normal(jax.random.PRNGKey(1), (B, 2, 6, 512))
+  aa, t = jitted_decoder()({"params": params}, feats)
+  assert aa.shape == t.shape == (B, NUM_FRAMES, 3)
+  np.testing.assert_array_equal(aa, 0.0)
+  np.testing.assert_allclose(t, np.broadcast_to(translation, (B, NUM_FRAMES, 3)), rtol=1e-6)
+
+
+def test_forward_driving_is_negative_tz_in_the_decoder_convention():
+  """The convention of ``constant_motion_params``, checked on the synthetic world.
+
+  For the pair (target, next) the decoder's un-inverted output is the
+  target→next transform, ``X_next = T @ X_target``; a camera driving forward
+  sees every point come closer, so ``tz < 0``, about minus the speed.
+  """
+  scene = synthetic.make_scene(0)
+  target, nxt = synthetic.camera_pose(scene, 10.0), synthetic.camera_pose(scene, 11.0)
+  t_target_to_next = np.linalg.inv(nxt) @ target  # camera-to-world poses
+  tx, ty, tz = t_target_to_next[:3, 3]
+  assert tz < 0 and abs(tz + scene.speed) < 0.05 * scene.speed
+  assert abs(tx) < 0.1 * scene.speed and abs(ty) < 0.1 * scene.speed

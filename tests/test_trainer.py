@@ -70,6 +70,19 @@ def test_train_logs_checkpoints_and_resumes_exactly(tmp_path, data_dir):
     assert json.load(f)["height"] == 32
 
 
+def test_initial_pose_translation_is_applied_and_checked(data_dir):
+  c = _tiny_config(data_dir, 1)
+  assert tuple(c.init_pose_translation) == (0.0, 0.0, -0.02)  # the demo's prior
+  nets = trainer.build_networks(c)
+  variables = trainer.initial_variables(c, nets, jax.random.PRNGKey(0))
+  last = variables["pose"]["params"]["net.3"]
+  np.testing.assert_array_equal(last["kernel"], 0.0)
+  np.testing.assert_allclose(last["bias"].reshape(2, 6), [[0, 0, 0, 0, 0, -2.0]] * 2, rtol=1e-6)
+  c.init_pose_translation = (0.0, -0.02)
+  with pytest.raises(ValueError, match=r"config.init_pose_translation must be empty or \(tx, ty, tz\)"):
+    trainer.initial_variables(c, nets, jax.random.PRNGKey(0))
+
+
 def test_resume_refuses_a_different_config(tmp_path):
   ckpt_lib.save_config(str(tmp_path), {"height": 32, "total_steps": 2})
   ckpt_lib.save_config(str(tmp_path), {"height": 32, "total_steps": 5})  # may change

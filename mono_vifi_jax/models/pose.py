@@ -12,11 +12,12 @@ Mono-ViFI keeps the two halves as separate networks with separate state dicts
 and builds the inverse from the same outputs with ``invert=True``.
 """
 
-from typing import Any, Optional, Sequence, Tuple, Union
+from typing import Any, Mapping, Optional, Sequence, Tuple, Union
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mono_vifi_jax.models.layers import Conv2d
 from mono_vifi_jax.models.resnet import ResNetEncoder
@@ -75,3 +76,30 @@ class PoseDecoder(nn.Module):
     out = POSE_SCALE * jnp.mean(jnp.mean(x.astype(jnp.float32), axis=2), axis=1)
     out = out.reshape(out.shape[0], self.num_frames_to_predict_for, 6)
     return out[..., :3], out[..., 3:]
+
+
+def constant_motion_params(params: Mapping[str, Any], translation: Sequence[float]):
+  """PoseDecoder ``params`` whose output is one fixed motion, whatever the input.
+
+  The last conv (``net.3``) gets a zero kernel and the bias that makes every
+  predicted transform "no rotation, ``translation``"; the other layers are kept.
+  Not in the official code (its decoder starts from PyTorch's default init):
+  ``config.init_pose_translation`` uses it to start a from-scratch run from a
+  motion prior, e.g. a camera driving forward (README, "The built-in demo").
+
+  Args:
+    params: the decoder's ``params`` (``{"net.0": ..., "net.3": {"kernel",
+      "bias"}}``).
+    translation: ``(tx, ty, tz)`` of the target→source transform returned
+      *without* inversion, in the network's units (camera axes x right, y down,
+      z forward): a camera moving forward between the two input frames is
+      ``(0, 0, -s)``.
+
+  Returns:
+    A new params dict (``params`` is not modified).
+  """
+  last = params["net.3"]
+  frames = last["bias"].shape[0] // 6
+  motion = np.concatenate([np.zeros(3), np.asarray(translation, np.float64)]) / POSE_SCALE
+  bias = jnp.asarray(np.tile(motion, frames), last["bias"].dtype)
+  return {**params, "net.3": {"kernel": jnp.zeros_like(last["kernel"]), "bias": bias}}
