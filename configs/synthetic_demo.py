@@ -8,9 +8,10 @@ Mono-ViFI with it as the frozen teacher, and evaluates single- and multi-frame
 depth on the held-out sequences next to two baselines. Deliberate differences
 from the official recipe, for a 2-core CPU and 15 minutes: IFRNet-S (not -L) as
 the training teacher (150 pre-training steps), 64×192 inputs, batch 2, and —
-since the networks start from scratch, not from ImageNet weights — 600 warm-up
+since the networks start from scratch, not from ImageNet weights — 400 warm-up
 steps on the monocular objective alone at lr 1e-3 (the depth decoder at 1e-4),
-then — with the multi-frame
+with the pose decoder started as a constant forward motion
+(``init_pose_translation``), then — with the multi-frame
 model started as a copy of the single-frame one — 100 steps of the full
 Mono-ViFI objective at the official lr 1e-4 (README, "The built-in demo").
 """
@@ -30,12 +31,12 @@ def get_config(arg=None):
   c.eval_vfi_size = "small"
   c.pretrain_vfi = True  # train the teacher first when vfi_weights is empty
   c.pretrain_vfi_steps = 150  # it does not beat frame averaging in this budget (README)
-  c.warmup_monocular_steps = 600
+  c.warmup_monocular_steps = 400
   c.warmup_lr = 1e-3
   c.warmup_depth_lr_scale = 0.1  # the unnormalised decoder at 1e-4 (README: the sigmoid saturates)
   c.warmup_init_multi_from_single = True
   c.init_pose_translation = (0.0, 0.0, -0.02)  # start from forward motion (README: 3 of 4 seeds failed without)
-  c.total_steps = 700
+  c.total_steps = 500
   c.num_epochs = 1
   c.decay_epochs = (1000,)
   c.lr = 1e-4
