@@ -148,3 +148,29 @@ def test_torch_default_init_bounds():
   bound = 1 / np.sqrt(4 * 9)
   assert float(jnp.max(jnp.abs(v["params"]["kernel"]))) <= bound
   assert float(jnp.max(jnp.abs(v["params"]["kernel"]))) > 0.5 * bound
+
+
+def test_max_pool_gradient_survives_xla_recomputation(rng):
+  """The stem (conv, training-mode BatchNorm, ReLU, max-pool), vmapped, under ``jit(grad)``.
+
+  XLA may recompute the pool's input in two fusions that round differently. A
+  backward pass that finds the maximum by comparing that recomputed input with
+  the output then misses maxima and drops their gradients (68% of the largest
+  kernel gradient here); routing by the index recorded in the forward pass
+  gives the eager result.
+  """
+  x = jnp.asarray(rng.random((3, 2, 64, 192, 3), dtype=np.float32))
+  kernel = jnp.asarray(0.1 * rng.standard_normal((7, 7, 3, 64), dtype=np.float32))
+  cot = jnp.asarray(rng.standard_normal((3, 2, 16, 48, 64), dtype=np.float32))
+
+  def stem(k, xi):
+    y = jax.lax.conv_general_dilated(xi, k, (2, 2), ((3, 3), (3, 3)),
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    mean = y.mean((0, 1, 2))
+    var = jnp.mean(jnp.square(y - mean), (0, 1, 2))
+    return L.max_pool_3x3_s2(jax.nn.relu((y - mean) * jax.lax.rsqrt(var + 1e-5) * 1.3 + 0.1))
+
+  loss = lambda k: jnp.sum(jax.vmap(lambda xi: stem(k, xi))(x) * cot)
+  eager = jax.grad(loss)(kernel)
+  jitted = jax.jit(jax.grad(loss))(kernel)
+  assert max_rel_err(jitted, eager) < 1e-5

@@ -302,34 +302,47 @@ def max_pool_3x3_s2(x: Array) -> Array:
   windows sums their gradients in output order, so values and gradients are
   bit-identical to ``max_pool2d``. (Written out because JAX's generic rule
   for ``reduce_window`` max is 2.5–3× slower on the CPU.)
+
+  The forward pass records which tap won in each window (a running strict
+  ``>`` over the taps), and the backward pass routes by that index. It must
+  not find the winner by comparing the input with the output again: inside a
+  jitted step XLA may recompute the input (BatchNorm, ReLU) in two fusions
+  whose roundings differ by an ulp, and an equality test then misses the
+  maximum and drops its gradient.
   """
   return _max_pool_3x3_s2(x)
 
 
+def _pool_taps(x: Array):
+  """The 9 windows' taps of the −inf-padded input, in row-major order: ``[(dy, dx, tap)]``."""
+  n, h, w, c = x.shape
+  ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+  xp = jnp.pad(x, _POOL_PAD, constant_values=-jnp.inf)
+  return [(dy, dx, lax.slice(xp, (0, dy, dx, 0), (n, dy + 2 * ho - 1, dx + 2 * wo - 1, c),
+                             (1, 2, 2, 1)))
+          for dy in range(3) for dx in range(3)]
+
+
 def _max_pool_fwd(x):
-  y = _max_pool_3x3_s2(x)
-  return y, (x, y)
+  taps = _pool_taps(x)
+  best, winner = taps[0][2], jnp.zeros(taps[0][2].shape, jnp.int8)
+  for k, (_, _, tap) in enumerate(taps[1:], start=1):
+    better = tap > best  # strict: the first maximum keeps the gradient
+    best = jnp.where(better, tap, best)
+    winner = jnp.where(better, jnp.int8(k), winner)
+  return _max_pool_3x3_s2(x), (winner, x.shape)
 
 
 def _max_pool_bwd(res, g):
-  x, y = res
-  n, h, w, c = x.shape
-  _, ho, wo, _ = y.shape
-  xp = jnp.pad(x, _POOL_PAD, constant_values=-jnp.inf)
-  taken = jnp.zeros(y.shape, bool)
-  hits = []  # (dy, dx, first-maximum mask) in row-major tap order
-  for dy in range(3):
-    for dx in range(3):
-      tap = lax.slice(xp, (0, dy, dx, 0), (n, dy + 2 * ho - 1, dx + 2 * wo - 1, c), (1, 2, 2, 1))
-      hit = (tap == y) & ~taken
-      taken = taken | hit
-      hits.append((dy, dx, hit))
+  winner, (n, h, w, c) = res
+  _, ho, wo, _ = winner.shape
   # Input (py, px) is tap (dy, dx) of output ((py + 1 − dy)/2, (px + 1 − dx)/2):
   # the reversed tap order is PyTorch's output (row-major) accumulation order.
   zero = jnp.zeros((), g.dtype)
-  gx = jnp.zeros(xp.shape, g.dtype)
-  for dy, dx, hit in reversed(hits):
-    gx = gx + lax.pad(jnp.where(hit, g, zero), zero,
+  gx = jnp.zeros((n, h + 2, w + 2, c), g.dtype)
+  for k in reversed(range(9)):
+    dy, dx = divmod(k, 3)
+    gx = gx + lax.pad(jnp.where(winner == k, g, zero), zero,
                       ((0, 0, 0), (dy, h + 2 - dy - (2 * ho - 1), 1),
                        (dx, w + 2 - dx - (2 * wo - 1), 1), (0, 0, 0)))
   return (gx[:, 1:-1, 1:-1],)
