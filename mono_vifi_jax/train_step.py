@@ -143,9 +143,36 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
     return loss, (new_stats, terms)
 
   grads, (new_stats, terms) = jax.grad(loss_fn, has_aux=True)(state.params)
-  g_enc, g_rest = split_params(grads)
   copies = 2 if encoder_double_update and objective == "mono_vifi" else 1
+  new_params, opt_state, norms = apply_gradients(
+      state, grads, tx=tx, schedule=schedule, clip_norm=clip_norm, encoder_copies=copies,
+      lr_scales=lr_scales, backbone=getattr(nets, "backbone", None))
+  metrics = dict(terms)
+  metrics.update(norms)
+  new_state = state.replace(step=state.step + 1, params=new_params, batch_stats=new_stats,
+                            opt_state=opt_state)
+  return new_state, metrics
+
+
+def apply_gradients(state: TrainState, grads: Mapping[str, Any], *,
+                    tx: optax.GradientTransformation, schedule: Callable[[Array], Array],
+                    clip_norm: float = 5.0, encoder_copies: int = 2,
+                    lr_scales: Optional[Mapping[str, float]] = None, backbone=None):
+  """The official optimiser step on the gradients: ``clip_grad_norm_`` then ``AdamW.step``.
+
+  The official parameter list holds the shared encoder ``encoder_copies``
+  times (REFERENCE_NOTES G1), so the clip norm counts its gradient that many
+  times, the in-place clip scales it that many times, and AdamW updates it
+  that many times (its moments and step count advancing each time).
+
+  Returns:
+    ``(new_params, new_opt_state, norms)`` with ``grad_norm`` (the clip norm as
+    the reference computes it), ``param_norm``, ``update_norm`` and
+    ``learning_rate``.
+  """
+  g_enc, g_rest = split_params(grads)
   # clip_grad_norm_ over the parameter list, in which the encoder appears `copies` times.
+  copies = encoder_copies
   grad_norm = jnp.sqrt(copies * _sq_norm(g_enc) + _sq_norm(g_rest))
   coef = jnp.minimum(1.0, clip_norm / (grad_norm + 1e-6))
   g_enc = jax.tree_util.tree_map(lambda g: g * coef ** copies, g_enc)
@@ -161,7 +188,6 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   opt_enc = _set_lr(state.opt_state["encoder"], lr)
   # Parameters the encoder's forward never reads (Lite-Mono's unused norms) have
   # no gradient in PyTorch, so AdamW skips them: no update, no weight decay.
-  backbone = getattr(nets, "backbone", None)
   trainable = backbone.trainable_mask(p_enc) if backbone is not None and backbone.unused_params \
       else None
   new_enc = p_enc
@@ -174,12 +200,9 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
 
   new_params = dict(new_rest, encoder=new_enc)
   update_norm = jnp.sqrt(_sq_norm(jax.tree_util.tree_map(jnp.subtract, new_params, state.params)))
-  metrics = dict(terms)
-  metrics.update(grad_norm=grad_norm, param_norm=jnp.sqrt(_sq_norm(new_params)),
-                 update_norm=update_norm, learning_rate=lr)
-  new_state = state.replace(step=state.step + 1, params=new_params, batch_stats=new_stats,
-                            opt_state={"encoder": opt_enc, "rest": opt_rest})
-  return new_state, metrics
+  norms = dict(grad_norm=grad_norm, param_norm=jnp.sqrt(_sq_norm(new_params)),
+               update_norm=update_norm, learning_rate=lr)
+  return new_params, {"encoder": opt_enc, "rest": opt_rest}, norms
 
 
 def make_data_mesh(devices=None) -> jax.sharding.Mesh:
