@@ -26,6 +26,7 @@ def _tiny_config(tmp_data, total_steps):
   c.allow_random_vfi = True
   c.log_every = 1
   c.checkpoint_every = 1
+  c.keep_checkpoints = 1  # ~250 MB each (ResNet18s, IFRNet-S, AdamW moments)
   c.num_workers = 1
   return c
 
