@@ -427,3 +427,50 @@ def test_sadc_loss_default_uses_project_si_log(rng):
   local = jax.jit(lambda *a: affine.sadc_loss(*a, si_log_fn=_si_log_jax))(*args)
   np.testing.assert_allclose(project, local, rtol=1e-5)
   assert callable(losses.si_log_loss)
+
+
+def test_rectified_pose_explains_the_affine_view_of_the_synthetic_world():
+  """End to end on rendered frames: the affine views made as the data pipeline makes
+  them, the affine view's depth ``Z/ratio``, and the world's true motion rectified by
+  ``Rc`` reproject frame −1's view onto frame 0's as well as the plain warp does for the
+  plain frames; the unrectified motion does not."""
+  from mono_vifi_jax import geometry  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import augment, synthetic  # pylint: disable=import-outside-toplevel
+  h, w = 64, 192
+  scene = synthetic.make_scene(0)
+  native = [synthetic.render_frame(scene, t, 2 * h, 2 * w) for t in (9, 10)]
+  small = [synthetic.render_frame(scene, t, h, w) for t in (9, 10)]
+  k3 = small[1]["K"]
+  k4 = np.eye(4, dtype=np.float32)
+  k4[:3, :3] = k3
+  inv_k4 = np.linalg.inv(k4).astype(np.float32)
+  motion = (np.linalg.inv(small[0]["pose"].astype(np.float64))
+            @ small[1]["pose"].astype(np.float64)).astype(np.float32)[None]  # T_0→−1
+  static = ~small[1]["dynamic"]
+
+  def warp_error(src, tgt, depth, t, mask):
+    got = geometry.reproject(jnp.asarray(src)[None], jnp.asarray(depth)[None, ..., None],
+                             jnp.asarray(k4)[None], jnp.asarray(inv_k4)[None], jnp.asarray(t))
+    return float(np.abs(np.asarray(got)[0] - tgt)[mask].mean())
+
+  to_float = lambda img: np.asarray(img, np.float32) / 255.0
+  plain = warp_error(to_float(small[0]["image"]), to_float(small[1]["image"]), small[1]["depth"],
+                     motion, static)
+  rng = np.random.default_rng(0)
+  for _ in range(3):
+    params = affine.sample_affine_params(rng, 1, h, w)
+    p = {k: v[0] for k, v in params.items()}
+    views = [to_float(augment.affine_view(Image.fromarray(f["image"]), p["wr"], p["hr"], p["angle"],
+                                          p["w0"], p["h0"], w, h)) for f in native]
+    e = affine.host_affine_entries(params, k3[None], h, w)
+    angle, box = jnp.asarray(e["angle"]), jnp.asarray(e["box"])
+    depth_a = np.asarray(affine.affine_image(jnp.asarray(small[1]["depth"])[None, ..., None],
+                                             angle, box))[0, ..., 0] / e["ratio"][0]
+    still = np.asarray(affine.affine_image(jnp.asarray(static, jnp.float32)[None, ..., None],
+                                           angle, box))[0, ..., 0] > 0.999
+    mask = still & (e["valid_mask_rec"][0, ..., 0] > 0.999)
+    rectified = np.asarray(affine.rectify_pose(jnp.asarray(motion), jnp.asarray(e["Rc"])))
+    err_rect = warp_error(views[0], views[1], depth_a, rectified, mask)
+    err_raw = warp_error(views[0], views[1], depth_a, motion, mask)
+    assert err_rect < 1.5 * plain, (err_rect, plain)
+    assert err_rect < 0.6 * err_raw, (err_rect, err_raw)
