@@ -39,7 +39,9 @@ conditioned to ~1e-3 of their largest entry. On the built-in synthetic batch
 (64×192) our float32 gradients and the official ones each differ from ours
 computed in float64 (``--ours_float64``) by 5e-4 and 7e-4 (encoder), 3.7e-3
 and 8e-4 (pose encoder), 6e-4 and 7e-4 (pose decoder), while ours in float64
-matches the official losses to 2e-6. XLA's default CPU convolutions (YNNPACK
+matches the official losses to 2e-6. On the random batch at 96×320
+the pose encoder's stem is worse conditioned still: ours in float32 is 1.4e-2
+from the official, ours in float64 9.0e-3. XLA's default CPU convolutions (YNNPACK
 fusions) are worse: up to 5% of a ResNet18 leaf's largest gradient; our programs are
 compiled without them (``mono_vifi_jax.xla_options``), as here.
 Exits with status 1 when a relative error exceeds ``--tol``.
@@ -207,7 +209,7 @@ def main(argv=None) -> int:
                       help="scale of the random IFRNet flow outputs (default init gives < 1 px)")
   parser.add_argument("--tol", type=float, default=1e-4,
                       help="largest max rel error of the losses, running statistics and clip norm")
-  parser.add_argument("--grad_tol", type=float, default=1e-2,
+  parser.add_argument("--grad_tol", type=float, default=2e-2,
                       help="largest max rel error of a network's gradient (float32 conditioning: "
                            "see the module docstring)")
   parser.add_argument("--update_tol", type=float, default=2e-3,
