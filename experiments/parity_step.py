@@ -60,10 +60,12 @@ import time
 
 import numpy as np
 
+from mono_vifi_jax import mono_vifi
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import benchmark_official  # noqa: E402  pylint: disable=wrong-import-position
 
-DEPTH_NETS = ("encoder", "depth", "depth_mf", "fusion_module", "pose_encoder", "pose")
+DEPTH_NETS = mono_vifi.TRAINED  # the official checkpoint's trained networks
 
 
 def our_batch(kind: str, height: int, width: int, batch_size: int, seed: int):
@@ -85,7 +87,7 @@ def our_batch(kind: str, height: int, width: int, batch_size: int, seed: int):
 def official_inputs(batch):
   """Our flat NHWC batch as the official input dict (NCHW tensors, its key names)."""
   import torch  # pylint: disable=import-outside-toplevel
-  nchw = lambda x: torch.from_numpy(np.ascontiguousarray(np.moveaxis(np.asarray(x), -1, -3)))
+  from parity_official import nchw  # pylint: disable=import-outside-toplevel
   inputs = {}
   for kind, key in (("color", "frames"), ("color_aug", "frames_aug"),
                     ("color_affine", "frames_affine")):
@@ -143,10 +145,10 @@ def convert_depth(sds, height: int, width: int):
 
 
 class Table:
-  """Rows of (quantity, max |official|, max abs err, max rel err)."""
+  """Rows of (quantity, max |official|, max abs err, max rel err, worst leaf, tolerance)."""
 
   def __init__(self):
-    self.rows, self.tols = [], []
+    self.rows = []
 
   def add(self, name: str, got, want, tol: float) -> None:
     import jax  # pylint: disable=import-outside-toplevel
@@ -159,20 +161,19 @@ class Table:
     paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(want)]
     worst = int(np.argmax(errs))
     self.rows.append((name, scale, errs[worst], errs[worst] / max(scale, 1e-30),
-                      paths[worst] if len(paths) > 1 else ""))
-    self.tols.append(tol)
+                      paths[worst] if len(paths) > 1 else "", tol))
 
   def render(self) -> str:
     lines = ["| quantity | max \\|official\\| | max abs err | max rel err | tolerance | | worst leaf |",
              "|---|---|---|---|---|---|---|"]
-    for (name, scale, err, rel, leaf), tol in zip(self.rows, self.tols):
+    for name, scale, err, rel, leaf, tol in self.rows:
       lines.append(f"| {name} | {scale:.4g} | {err:.2e} | {rel:.2e} | {tol:g} | "
                    f"{'ok' if rel <= tol else 'FAIL'} | {leaf} |")
     return "\n".join(lines)
 
   @property
   def ok(self) -> bool:
-    return all(rel <= tol for (_, _, _, rel, _), tol in zip(self.rows, self.tols))
+    return all(rel <= tol for _, _, _, rel, _, tol in self.rows)
 
 
 def _float64_everywhere() -> None:
@@ -216,8 +217,9 @@ def main(argv=None) -> int:
                       help="largest max rel error of a network's update (new − old carries the "
                            "parameters' float32 rounding)")
   parser.add_argument("--image_noise", type=float, default=0.0,
-                      help="add U(0, this) noise to every image, breaking the exact ties of flat "
-                           "regions (see the module docstring)")
+                      help="diagnostic: add U(0, this) noise to every image, breaking exact ties "
+                           "of flat regions in the max-pools (on the synthetic batch it changes the "
+                           "gradient errors little)")
   parser.add_argument("--ours_float64", action="store_true",
                       help="diagnostic: run our side in float64 (every float32 of this package "
                            "becomes float64) to tell rounding from a difference in the maths")
@@ -231,7 +233,7 @@ def main(argv=None) -> int:
   import parity_official
   import jax
   import jax.numpy as jnp
-  from mono_vifi_jax import convert, losses, mono_vifi, xla_options
+  from mono_vifi_jax import convert, losses, xla_options
   from mono_vifi_jax import train_step as ts
   jax.config.update("jax_default_matmul_precision", "highest")
   if args.ours_float64:
@@ -293,28 +295,27 @@ def main(argv=None) -> int:
       batch = {k: np.asarray(v, np.float64) if np.asarray(v).dtype == np.float32 else v
                for k, v in batch.items()}
     state = ts.create_train_state(variables, jax.random.PRNGKey(args.seed), tx)
-    jbatch = {k: jnp.asarray(v) for k, v in batch.items()
-              if k in ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "inv_K",
-                       "Rc", "ratio", "angle", "box", "valid_mask_rec", "valid_mask_cons")}
+    jbatch = {k: jnp.asarray(batch[k]) for k in mono_vifi.BATCH_KEYS if k in batch}
     objective = functools.partial(mono_vifi.compute_losses, nets=nets, lamda=opt.lamda,
                                   use_affine=bool(opt.use_affine),
                                   smoothness_weight=opt.disparity_smoothness)
-    grad_fn = xla_options.jit(jax.grad(lambda p: objective(p, state.batch_stats, state.vfi, jbatch,
-                                                   state.rng), has_aux=True))
+    grad_fn = xla_options.jit(jax.grad(
+        lambda p: objective(p, state.batch_stats, state.vfi, jbatch, state.rng), has_aux=True))
     print("compiling our loss gradient ...", flush=True)
     grads, (new_stats, terms, _) = grad_fn(state.params)
     # The optimiser on the official gradients: Adam's first step is lr·g/(|g| + eps), whose
     # sign follows tiny gradients, so updates from two sets of gradients are not comparable.
-    apply = xla_options.jit(functools.partial(ts.apply_gradients, tx=tx,
-                                      schedule=lambda s: jnp.float32(opt.learning_rate),
-                                      clip_norm=5.0, encoder_copies=2))
-    new_params, _, norms = apply(state, {n: off_grads[n]["params"] for n in DEPTH_NETS})
+    apply = xla_options.jit(functools.partial(
+        ts.apply_gradients, tx=tx, schedule=lambda s: jnp.float32(opt.learning_rate),
+        clip_norm=5.0, encoder_copies=2))
+    off_params_grads = {n: off_grads[n]["params"] for n in DEPTH_NETS}
+    new_params, _, norms = apply(state, off_params_grads)
   finally:
     losses.base_loss = base_loss
 
   if args.dump:
     flat = {}
-    for side, tree in (("ours", grads), ("official", {n: off_grads[n]["params"] for n in DEPTH_NETS})):
+    for side, tree in (("ours", grads), ("official", off_params_grads)):
       for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
         flat[f"{side}{jax.tree_util.keystr(path)}"] = np.asarray(leaf)
     np.savez(args.dump, **flat)

@@ -47,6 +47,9 @@ Batch = Mapping[str, Array]
 TRAINED = ("encoder", "depth", "depth_mf", "fusion_module", "pose_encoder", "pose")
 WITH_BATCH_STATS = ("encoder", "pose_encoder")
 EMBT = 0.5  # time of the interpolated frame between its two neighbours
+# The batch entries the objectives read (the table of the module docstring).
+BATCH_KEYS = ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "inv_K", "Rc",
+              "ratio", "angle", "box", "valid_mask_rec", "valid_mask_cons")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -171,11 +171,10 @@ def apply_gradients(state: TrainState, grads: Mapping[str, Any], *,
     ``learning_rate``.
   """
   g_enc, g_rest = split_params(grads)
-  # clip_grad_norm_ over the parameter list, in which the encoder appears `copies` times.
-  copies = encoder_copies
-  grad_norm = jnp.sqrt(copies * _sq_norm(g_enc) + _sq_norm(g_rest))
+  # clip_grad_norm_ over the parameter list, in which the encoder appears `encoder_copies` times.
+  grad_norm = jnp.sqrt(encoder_copies * _sq_norm(g_enc) + _sq_norm(g_rest))
   coef = jnp.minimum(1.0, clip_norm / (grad_norm + 1e-6))
-  g_enc = jax.tree_util.tree_map(lambda g: g * coef ** copies, g_enc)
+  g_enc = jax.tree_util.tree_map(lambda g: g * coef ** encoder_copies, g_enc)
   g_rest = jax.tree_util.tree_map(lambda g: g * coef, g_rest)
 
   lr = schedule(state.step)
@@ -191,7 +190,7 @@ def apply_gradients(state: TrainState, grads: Mapping[str, Any], *,
   trainable = backbone.trainable_mask(p_enc) if backbone is not None and backbone.unused_params \
       else None
   new_enc = p_enc
-  for _ in range(copies):
+  for _ in range(encoder_copies):
     upd_enc, opt_enc = tx.update(g_enc, opt_enc, new_enc)
     if trainable is not None:
       upd_enc = jax.tree_util.tree_map(lambda u, keep: u if keep else jnp.zeros_like(u),

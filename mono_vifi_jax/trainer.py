@@ -47,10 +47,8 @@ def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
 
 def _global_batch(local: Dict[str, np.ndarray], sharding) -> Dict[str, jax.Array]:
   """Host-local numpy batch -> global arrays sharded along the batch axis."""
-  keys = ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "inv_K", "Rc", "ratio",
-          "angle", "box", "valid_mask_rec", "valid_mask_cons")
   return {k: jax.make_array_from_process_local_data(sharding, np.asarray(local[k]))
-          for k in keys if k in local}
+          for k in mono_vifi.BATCH_KEYS if k in local}
 
 
 # ---------------------------------------------------------------------------

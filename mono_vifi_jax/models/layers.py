@@ -314,19 +314,18 @@ def max_pool_3x3_s2(x: Array) -> Array:
 
 
 def _pool_taps(x: Array):
-  """The 9 windows' taps of the −inf-padded input, in row-major order: ``[(dy, dx, tap)]``."""
+  """The 9 taps ``[N, Ho, Wo, C]`` of the −inf-padded input; tap k is offset ``divmod(k, 3)``."""
   n, h, w, c = x.shape
   ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
   xp = jnp.pad(x, _POOL_PAD, constant_values=-jnp.inf)
-  return [(dy, dx, lax.slice(xp, (0, dy, dx, 0), (n, dy + 2 * ho - 1, dx + 2 * wo - 1, c),
-                             (1, 2, 2, 1)))
+  return [lax.slice(xp, (0, dy, dx, 0), (n, dy + 2 * ho - 1, dx + 2 * wo - 1, c), (1, 2, 2, 1))
           for dy in range(3) for dx in range(3)]
 
 
 def _max_pool_fwd(x):
   taps = _pool_taps(x)
-  best, winner = taps[0][2], jnp.zeros(taps[0][2].shape, jnp.int8)
-  for k, (_, _, tap) in enumerate(taps[1:], start=1):
+  best, winner = taps[0], jnp.zeros(taps[0].shape, jnp.int8)
+  for k, tap in enumerate(taps[1:], start=1):
     better = tap > best  # strict: the first maximum keeps the gradient
     best = jnp.where(better, tap, best)
     winner = jnp.where(better, jnp.int8(k), winner)
