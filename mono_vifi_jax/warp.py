@@ -17,6 +17,8 @@ Conventions used throughout this module:
 Everything is a pure function of arrays: jit-, vmap- and grad-friendly.
 """
 
+import functools
+import math
 from typing import Sequence, Tuple
 
 import jax
@@ -169,6 +171,115 @@ def _linear_matrix(in_size: int, out_size: int, align_corners: bool) -> np.ndarr
   return mat
 
 
+MAX_PHASES = 8  # longest polyphase stencil; other ratios use the dense matrix
+
+
+def linear_stencil(in_size: int, out_size: int, align_corners: bool):
+  """``linear_taps`` as a polyphase stencil of strided slices, where it is one.
+
+  Write the output index as ``o = f·i + r`` (phase ``r < f``) and let the input
+  advance by ``s`` per ``i``, with ``in/out = s/f`` in lowest terms. When every
+  phase reads its taps at a fixed offset, ``i0[o] = clip(s·i + d_r)`` and
+  ``i1[o] = clip(s·i + d_r + 1)`` for all ``i`` (``clip`` to ``[0, in − 1]``:
+  PyTorch's clamping at the borders is then an edge padding of one sample;
+  ``i1`` is free where ``λ = 0``),
+  the resize is ``f`` blends of two strided slices of the edge-padded input,
+  interleaved. This holds for every ratio with ``align_corners=False`` and for
+  integer ratios with ``align_corners=True`` only in special cases.
+
+  Returns:
+    ``(f, s, [(d_r, lam_r) for r < f])`` with ``lam_r`` the ``[out / f]``
+    float32 weights of phase ``r`` (exactly ``linear_taps``' λ), or None
+    when the taps are not such a stencil or it would need more than
+    ``MAX_PHASES`` phases.
+  """
+  g = math.gcd(in_size, out_size)
+  s, f = in_size // g, out_size // g
+  if f > MAX_PHASES:
+    return None
+  i0, i1, lam = linear_taps(in_size, out_size, align_corners)
+  n = out_size // f
+  i = np.arange(n)
+  phases = []
+  for r in range(f):
+    o = f * i + r
+    d = int(i0[o[n // 2]] - s * (n // 2))
+    if d < -1 or s * (n - 1) + d + 1 > in_size:
+      return None
+    # A second tap of weight 0 (PyTorch's clamped first sample) may be read anywhere.
+    if not (np.array_equal(np.clip(s * i + d, 0, in_size - 1), i0[o])
+            and np.all((np.clip(s * i + d + 1, 0, in_size - 1) == i1[o]) | (lam[o] == 0))):
+      return None
+    phases.append((d, lam[o]))
+  return f, s, phases
+
+
+def _matrix_axis(x: Array, axis: int, mat: np.ndarray) -> Array:
+  """``x`` times the ``[out, in]`` matrix ``mat`` along ``axis``, at full float32 precision."""
+  y = jnp.einsum("...i,oi->...o", jnp.moveaxis(x, axis, -1), jnp.asarray(mat, x.dtype),
+                 precision=jax.lax.Precision.HIGHEST)
+  return jnp.moveaxis(y, -1, axis)
+
+
+def _stencil_axis(x: Array, axis: int, out_size: int, stencil) -> Array:
+  """``linear_stencil``'s strided-slice form along ``axis``."""
+  f, s, phases = stencil
+  n = out_size // f
+  pad = [(0, 0)] * x.ndim
+  pad[axis] = (1, 1)
+  xp = jnp.pad(x, pad, mode="edge")  # xp[k + 1] = x[clip(k)]
+  shape = [1] * x.ndim
+  shape[axis] = n
+  outs = []
+  for d, lam in phases:
+    a = jax.lax.slice_in_dim(xp, d + 1, d + 1 + s * (n - 1) + 1, stride=s, axis=axis)
+    b = jax.lax.slice_in_dim(xp, d + 2, d + 2 + s * (n - 1) + 1, stride=s, axis=axis)
+    w1 = jnp.asarray(lam.reshape(shape), x.dtype)
+    w0 = jnp.asarray((np.float32(1.0) - lam).reshape(shape), x.dtype)
+    outs.append(w0 * a + w1 * b)
+  if f == 1:
+    return outs[0]
+  y = jnp.stack(outs, axis=axis + 1)  # [..., n, f, ...] -> [..., n·f, ...]
+  return y.reshape(x.shape[:axis] + (out_size,) + x.shape[axis + 1:])
+
+
+def _resize_axis(x: Array, axis: int, out_size: int, align_corners: bool) -> Array:
+  """1-D linear interpolation of ``x`` along ``axis`` to ``out_size`` samples.
+
+  Forward: strided slices of the edge-padded input where the taps form a
+  stencil (``linear_stencil``: every integer up- or down-sampling factor, and
+  most other ratios, without align-corners), a few elementwise blends; else
+  the product with the ``[out, in]`` interpolation matrix (``_linear_matrix``)
+  at full float32 precision. Each output is ``(1 − λ)·x[i0] + λ·x[i1]`` in both
+  forms. Backward: the product with the transposed matrix, which XLA's CPU
+  backend runs faster than the transpose of the slices (pads with interior
+  padding).
+  """
+  if out_size == x.shape[axis]:
+    return x
+  return _resize_axis_vjp(x, axis, x.shape[axis], out_size, align_corners)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3, 4))
+def _resize_axis_vjp(x: Array, axis: int, in_size: int, out_size: int,
+                     align_corners: bool) -> Array:
+  stencil = linear_stencil(in_size, out_size, align_corners)
+  if stencil is None:
+    return _matrix_axis(x, axis, _linear_matrix(in_size, out_size, align_corners))
+  return _stencil_axis(x, axis, out_size, stencil)
+
+
+def _resize_axis_fwd(x, axis, in_size, out_size, align_corners):
+  return _resize_axis_vjp(x, axis, in_size, out_size, align_corners), None
+
+
+def _resize_axis_bwd(axis, in_size, out_size, align_corners, _, g):
+  return (_matrix_axis(g, axis, _linear_matrix(in_size, out_size, align_corners).T),)
+
+
+_resize_axis_vjp.defvjp(_resize_axis_fwd, _resize_axis_bwd)
+
+
 def resize_bilinear(x: Array, size: Tuple[int, int], align_corners: bool = False) -> Array:
   """``F.interpolate(mode="bilinear", antialias=False)`` by output size, NHWC.
 
@@ -178,10 +289,11 @@ def resize_bilinear(x: Array, size: Tuple[int, int], align_corners: bool = False
   No antialiasing when downsampling (unlike ``jax.image.resize``'s default), so
   a ×0.5 resize with ``align_corners=False`` is the mean of each 2×2 block.
 
-  Computed as two small dense matrix products (rows, then columns) at full
-  float32 precision rather than gathers: the same two-tap sums, but a
-  gradient that is a matrix product too instead of a scatter-add, which
-  compiles and runs much faster (D-HRNet's fuse layers, IFRNet, the decoders).
+  The width is interpolated first, then the height, each output being
+  ``(1 − λ)·a + λ·b``: PyTorch's CPU kernel sums in that order
+  (``h0·(w0·x00 + w1·x01) + h1·(w0·x10 + w1·x11)``). Each axis is a
+  polyphase stencil of strided slices where its ratio allows
+  (``_resize_axis``), else a small dense matrix product.
 
   Args:
     x: ``[B, H, W, C]``.
@@ -192,17 +304,8 @@ def resize_bilinear(x: Array, size: Tuple[int, int], align_corners: bool = False
     ``[B, out_h, out_w, C]``.
   """
   out_h, out_w = int(size[0]), int(size[1])
-  _, in_h, in_w, _ = x.shape
-  if (out_h, out_w) == (in_h, in_w):
-    return x
-  hi = jax.lax.Precision.HIGHEST
-  if out_h != in_h:
-    a_h = jnp.asarray(_linear_matrix(in_h, out_h, align_corners), x.dtype)
-    x = jnp.einsum("oh,nhwc->nowc", a_h, x, precision=hi)
-  if out_w != in_w:
-    a_w = jnp.asarray(_linear_matrix(in_w, out_w, align_corners), x.dtype)
-    x = jnp.einsum("pw,nowc->nopc", a_w, x, precision=hi)
-  return x
+  x = _resize_axis(x, 2, out_w, align_corners)
+  return _resize_axis(x, 1, out_h, align_corners)
 
 
 def _resize_bilinear_gather(x: Array, size: Tuple[int, int], align_corners: bool = False) -> Array:

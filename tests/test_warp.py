@@ -82,6 +82,57 @@ def test_resize_matrices_equal_the_two_tap_gathers(rng, align_corners, shape, si
                              warp._resize_bilinear_gather(img, size, align_corners), atol=1e-6)
 
 
+@pytest.mark.parametrize("in_size,out_size,align_corners", [
+    (20, 40, False), (40, 20, False), (640, 320, False), (192, 6, False), (12, 48, False),
+    (64, 96, False), (192, 320, False), (7, 20, True), (9, 17, True), (5, 5, False)])
+def test_stencil_resize_equals_the_matrix_product(rng, in_size, out_size, align_corners):
+  """The polyphase form blends the same two taps with the same weights as the matrix."""
+  x = jnp.asarray(rng.standard_normal((2, 3, in_size, 4)).astype(np.float32))
+  mat = jnp.asarray(warp._linear_matrix(in_size, out_size, align_corners))
+  want = jnp.einsum("nhic,oi->nhoc", x, mat, precision="highest")
+  got = warp._resize_axis(x, 2, out_size, align_corners)
+  np.testing.assert_allclose(got, want, atol=1e-6)
+  # ... and so does its gradient (the transpose of the matrix).
+  cot = jnp.asarray(rng.standard_normal(want.shape).astype(np.float32))
+  g_want = jnp.einsum("nhoc,oi->nhic", cot, mat, precision="highest")
+  g_got = jax.vjp(lambda v: warp._resize_axis(v, 2, out_size, align_corners), x)[1](cot)[0]
+  np.testing.assert_allclose(g_got, g_want, atol=1e-5)
+
+
+@pytest.mark.parametrize("shape,size,align_corners", [((6, 10), (12, 20), False),
+                                                  ((12, 20), (6, 5), False),
+                                                  ((5, 7), (9, 13), True)])
+def test_check_grads_resize(rng, shape, size, align_corners):
+  # Reverse mode only: the backward pass is a custom VJP (the transposed matrix).
+  x = jnp.asarray(rng.standard_normal((2, *shape, 3)))
+  with jax.enable_x64():
+    check_grads(lambda v: warp.resize_bilinear(v, size, align_corners), (x.astype(jnp.float64),),
+                order=1, modes=("rev",), eps=1e-4)
+
+
+def test_integer_ratios_are_stencils():
+  # Every resize of the train step (2x up, 1/2^k down) avoids the dense matrix.
+  for in_size, out_size in [(20, 40), (320, 640), (640, 320), (640, 20), (192, 12), (96, 192)]:
+    f, s, phases = warp.linear_stencil(in_size, out_size, False)
+    assert (f, s) == ((out_size // in_size, 1) if out_size > in_size else (1, in_size // out_size))
+    assert len(phases) == f
+  # 2x up: phase 0 blends (i-1, i) with weights (0.25, 0.75), phase 1 (i, i+1) with (0.75, 0.25);
+  # the first output is x[0] exactly (PyTorch clamps its source position at 0: weight 0).
+  _, _, ((d0, lam0), (d1, lam1)) = warp.linear_stencil(8, 16, False)
+  assert (d0, d1) == (-1, 0)
+  np.testing.assert_array_equal(lam0, [0.0] + [0.75] * 7)
+  np.testing.assert_array_equal(lam1, [0.25] * 8)
+  assert warp.linear_stencil(9, 17, True) is None or warp.linear_stencil(9, 17, True)[0] <= 8
+  assert warp.linear_stencil(7, 97, False) is None  # 97 phases: the matrix
+
+
+def test_two_x_upsample_edges_are_exact(rng):
+  x = jnp.asarray(rng.standard_normal((1, 5, 6, 2)).astype(np.float32))
+  y = warp.resize_bilinear(x, (10, 12))
+  np.testing.assert_array_equal(y[:, 0, 0], x[:, 0, 0])
+  np.testing.assert_array_equal(y[:, -1, -1], x[:, -1, -1])
+
+
 def test_half_resize_is_block_mean(rng):
   img = rng.standard_normal((1, 8, 6, 2)).astype(np.float32)
   block = img.reshape(1, 4, 2, 3, 2, 2).mean(axis=(2, 4))
