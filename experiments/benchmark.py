@@ -1,19 +1,24 @@
-"""Benchmarks the fused Mono-ViFI train step (a benchmark, not a test).
+"""Benchmarks the fused Mono-ViFI train step or the depth predictor (a benchmark, not a test).
 
   python experiments/benchmark.py --config configs/depth.py:ResNet18_KITTI_MR \
       --config.height=96 --config.width=320 --config.batch_size=2 --steps 5 --output bench.json
+  python experiments/benchmark.py --mode single --config.height=192 --config.width=640
 
-Feeds a fixed random batch (no input pipeline, so this measures the device
-step alone) and prints and writes as JSON: compile time, seconds per step
-(median over ``--steps`` after the first), samples/s, and peak device memory
-(``memory_stats`` where the backend reports it, else the process's peak RSS).
+``--mode step`` (default) feeds a fixed random batch to the compiled train step
+(no input pipeline, so this measures the device step alone). ``--mode single``
+and ``--mode multi`` time the predictor's forward pass on ``--batch_size``
+random frames (1 by default): single-frame (encoder + decoder) and
+multi-frame (IFRNet-``--vfi_size`` flows, encoder on three frames, fusion,
+multi-frame decoder), as the official evaluation runs them. Compile time is
+measured apart. It prints and writes as JSON: compile time, seconds per call
+(median over ``--steps`` after the first), samples/s, and peak memory
+(``memory_stats`` where the backend reports it, else the process's peak RSS,
+which on the CPU includes the compiler's own peak).
 """
 
 import json
 import os
-import resource
 import sys
-import time
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
@@ -22,74 +27,55 @@ if _ROOT not in sys.path:
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
+from mono_vifi_jax import benchmarking  # noqa: E402
+
 _CONFIG = config_flags.DEFINE_config_file(
     "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR", "Run configuration.",
     lock_config=True)
-_STEPS = flags.DEFINE_integer("steps", 5, "Timed steps after the compiled first one.")
+_MODE = flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
+                          "The train step, or single-/multi-frame inference.")
+_STEPS = flags.DEFINE_integer("steps", 5, "Timed calls after the compiled first one.")
+_BATCH = flags.DEFINE_integer("batch_size", 1, "Inference batch size (the step uses config.batch_size).")
+_VFI_SIZE = flags.DEFINE_enum("vfi_size", "small", ("small", "large"),
+                              "The interpolator of multi-frame inference.")
 _OUTPUT = flags.DEFINE_string("output", "", "Write the results here as JSON.")
-
-
-def peak_memory_bytes():
-  import jax  # pylint: disable=import-outside-toplevel
-  stats = jax.devices()[0].memory_stats() or {}
-  if "peak_bytes_in_use" in stats:
-    return int(stats["peak_bytes_in_use"]), "device peak_bytes_in_use"
-  return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024, "host peak RSS"
-
-
-def compile_step(config):
-  """The fused train step for ``config`` on a fixed random batch, compiled.
-
-  Returns ``(compiled, state, batch, compile_seconds)``; ``compiled(state,
-  batch)`` returns ``(state, metrics)`` and donates the state.
-  """
-  # pylint: disable=import-outside-toplevel
-  import jax
-  from mono_vifi_jax import train_step as ts
-  from mono_vifi_jax import trainer
-  from mono_vifi_jax.data import fake
-
-  nets = trainer.build_networks(config)
-  tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
-  state = ts.create_train_state(nets.init(jax.random.PRNGKey(0), config.height, config.width),
-                                jax.random.PRNGKey(1), tx)
-  step = ts.jit_train_step(mesh=ts.make_data_mesh(), nets=nets, tx=tx,
-                           schedule=ts.step_decay_schedule(config.lr, 1000, [15]),
-                           encoder_double_update=config.encoder_double_update,
-                           use_affine=config.use_affine, lamda=config.lamda)
-  batch = fake.random_batch(config.height, config.width, config.batch_size)
-  t0 = time.time()
-  compiled = step.lower(state, batch).compile()
-  return compiled, state, batch, time.time() - t0
 
 
 def main(argv):
   del argv
   import jax  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
 
   config = _CONFIG.value
-  compiled, state, batch, compile_s = compile_step(config)
-  state, metrics = compiled(state, batch)
-  jax.block_until_ready(metrics)
-  times = []
-  for _ in range(_STEPS.value):
-    t0 = time.time()
-    state, metrics = compiled(state, batch)
-    jax.block_until_ready(metrics)
-    times.append(time.time() - t0)
-  sec = float(np.median(times))
-  mem, mem_kind = peak_memory_bytes()
   dev = jax.devices()[0]
-  result = {
-      "config": config.name, "height": config.height, "width": config.width,
-      "batch_size": config.batch_size, "vfi_size": config.vfi_size, "backbone": config.backbone,
-      "dtype": config.dtype, "devices": jax.device_count(),
-      "device_kind": getattr(dev, "device_kind", dev.platform),
+  result = {"mode": _MODE.value, "config": config.name, "height": config.height,
+            "width": config.width, "backbone": config.backbone, "dtype": config.dtype,
+            "devices": jax.device_count(), "device_kind": getattr(dev, "device_kind", dev.platform)}
+  if _MODE.value == "step":
+    compiled, state, batch, compile_s = benchmarking.compile_step(config)
+    holder = {"state": state}
+
+    def run():
+      holder["state"], holder["metrics"] = compiled(holder["state"], batch)
+      jax.block_until_ready(holder["metrics"])
+
+    batch_size = config.batch_size
+    result.update(batch_size=batch_size, vfi_size=config.vfi_size,
+                  xla_program_bytes=benchmarking.program_memory(compiled))
+  else:
+    run, compiled, compile_s = benchmarking.compile_inference(config, _MODE.value, _BATCH.value,
+                                                              _VFI_SIZE.value)
+    result["xla_program_bytes"] = benchmarking.program_memory(compiled)
+    batch_size = _BATCH.value
+    result.update(batch_size=batch_size, vfi_size=_VFI_SIZE.value if _MODE.value == "multi" else None)
+  sec, times = benchmarking.time_calls(run, _STEPS.value)
+  mem, mem_kind = benchmarking.peak_memory_bytes()
+  result.update({
       "compile_s": round(compile_s, 2), "sec_per_step": round(sec, 4),
-      "samples_per_sec": round(config.batch_size / sec, 3), "step_times": [round(t, 4) for t in times],
-      "peak_memory_bytes": mem, "peak_memory_kind": mem_kind, "loss": float(metrics["loss"]),
-  }
+      "samples_per_sec": round(batch_size / sec, 3), "step_times": [round(t, 4) for t in times],
+      "peak_memory_bytes": mem, "peak_memory_kind": mem_kind,
+  })
+  if _MODE.value == "step":
+    result["loss"] = float(holder["metrics"]["loss"])
   print(json.dumps(result, indent=2))
   if _OUTPUT.value:
     with open(_OUTPUT.value, "w") as f:

@@ -26,12 +26,27 @@ timm/yacs). A CUDA build of torchvision next to a CPU-only torch fails on
 import while registering its compiled operators (``torchvision::nms``), which
 this step never uses; that registration is then skipped and the shim listed.
 
-Output: JSON with seconds per step (median over ``--steps`` after two
-untimed steps), every step time, process CPU seconds per step, the thread
-count and the torch version.
+By default each side runs in its own process (``--side both``), in the order
+official, ours, official, ours ... for ``--rounds`` rounds: our side is
+``experiments/benchmark.py`` at the same setting (the ``ResNet18_KITTI_MR``
+config, IFRNet-L, affine on), the official side this script with
+``--side official``. Two implementations in one process slow each other
+(3–13% measured), so only separate processes give the standalone ratio. The
+summary holds each side's per-process medians, their median, the ratio
+official / ours, and each process's peak RSS (the official one after its
+steps; ours includes XLA's compiler, which on the CPU peaks during compile).
 
-``--alternate`` also builds our fused step (``benchmark.py``'s setting: the
-``ResNet18_KITTI_MR`` config at the same size, IFRNet-L, affine on) in the same
+``--mode single`` and ``--mode multi`` time inference instead, batch 1 under
+``torch.no_grad()`` in eval mode: the single-frame model (encoder and
+decoder) and the multi-frame one as ``evaluate_depth_mf.py`` runs it (IFRNet-S
+flows of (−1, +1), the encoder on each of the three frames, the fusion
+module, the decoder), against ``benchmark.py --mode single|multi``.
+
+Output (``--side official``): JSON with seconds per step (median over
+``--steps`` after two untimed steps), every step time, process CPU seconds
+per step, the peak RSS, the thread count and the torch version.
+
+``--alternate`` (train step only) instead builds our fused step in the same
 process and alternates the two one step at a time, swapping the order every
 round, so that a machine whose speed drifts affects both alike; it adds our
 times and the per-round ratio ours/official to the JSON. This needs JAX and
@@ -74,12 +89,18 @@ def _import_torchvision(shims: list) -> None:
   importlib.import_module("torchvision")
 
 
-def import_official_trainer(repo: str, config: str, shims: list):
-  """Imports the official ``train`` module with ``options`` parsed from ``config``."""
+def check_checkout(repo: str) -> str:
+  """The absolute path of ``repo``; exits naming it unless it looks like a Mono-ViFI checkout."""
   repo = os.path.abspath(repo)
   if not os.path.isfile(os.path.join(repo, "train.py")) or not os.path.isdir(
       os.path.join(repo, "networks")):
     raise SystemExit(f"error: {repo} does not look like a Mono-ViFI checkout (no train.py)")
+  return repo
+
+
+def import_official_trainer(repo: str, config: str, shims: list):
+  """Imports the official ``train`` module with ``options`` parsed from ``config``."""
+  repo = check_checkout(repo)
   cfg_path = os.path.join(repo, config)
   if not os.path.isfile(cfg_path):
     raise SystemExit(f"error: no config file {cfg_path}")
@@ -192,12 +213,12 @@ def our_step(height: int, width: int, batch_size: int):
   if root not in sys.path:
     sys.path.insert(0, root)
   import jax
-  import benchmark
+  from mono_vifi_jax import benchmarking
   from configs import depth as depth_configs
   config = depth_configs.get_config("ResNet18_KITTI_MR")
   with config.unlocked():
     config.height, config.width, config.batch_size = height, width, batch_size
-  compiled, state, batch, _ = benchmark.compile_step(config)
+  compiled, state, batch, _ = benchmarking.compile_step(config)
   holder = [state]
 
   def run():
@@ -207,22 +228,71 @@ def our_step(height: int, width: int, batch_size: int):
   return run
 
 
-def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--official_repo", required=True, help="a checkout of LiuJF1226/Mono-ViFI")
-  parser.add_argument("--config", default="configs/resnet18/ResNet18_KITTI_MR.txt",
-                      help="official config file, relative to the checkout")
-  parser.add_argument("--height", type=int, default=96)
-  parser.add_argument("--width", type=int, default=320)
-  parser.add_argument("--batch_size", type=int, default=2)
-  parser.add_argument("--steps", type=int, default=5, help="timed steps after two untimed ones")
-  parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-  parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument("--alternate", action="store_true",
-                      help="alternate with our jitted step in this process (needs JAX)")
-  parser.add_argument("--output", default="", help="write the results here as JSON")
-  args = parser.parse_args(argv)
+def official_inference(tr, nets, mode: str, height: int, width: int, seed: int):
+  """The official single- or multi-frame forward pass at batch 1, as a no-argument callable."""
+  import torch  # pylint: disable=import-outside-toplevel
+  md2 = nets["monodepth2"]
+  torch.manual_seed(seed)
+  encoder = md2.DepthEncoder(18, False).eval()
+  decoder = md2.DepthDecoder(encoder.num_ch_enc, range(1)).eval()
+  g = torch.Generator().manual_seed(seed)
+  imgs = [torch.rand(1, 3, height, width, generator=g) for _ in range(3)]
+  if mode == "single":
+    def run():
+      with torch.no_grad():
+        return decoder(encoder(imgs[1]))[("disp", 0)]
+    return run
+  fusion = nets["fusion_module"].FusionModule(tr.opt, encoder.num_ch_enc).eval()
+  vfi = nets["IFRNet"].IFRNet(scale="small").eval()
+  embt = torch.full((1, 1, 1, 1), 0.5)
 
+  def run_multi():
+    with torch.no_grad():
+      flow_prev, flow_next, mask = vfi(imgs[0], imgs[2], embt, onlyFlow=True)
+      feats = [encoder(imgs[0]), encoder(imgs[1]), encoder(imgs[2])]
+      return decoder(fusion(feats, [flow_prev, flow_next], mask))[("disp", 0)]
+  return run_multi
+
+
+# torch op name fragment -> family, first match wins (self CPU time of each op).
+_TORCH_FAMILIES = (
+    ("convolution (backward)", ("convolution_backward", "ConvolutionBackward")),
+    ("convolution (forward)", ("convolution", "conv2d", "mkldnn_conv")),
+    ("batch norm", ("batch_norm",)),
+    ("grid sample (bilinear warp)", ("grid_sampler",)),
+    ("upsample / interpolate", ("upsample",)),
+    ("pooling", ("pool",)),
+    ("pad / cat / copy", ("pad", "cat", "copy", "clone", "contiguous", "stack", "index", "slice")),
+    ("optimizer (AdamW, clip)", ("_foreach", "adamw", "addcdiv", "addcmul", "lerp", "norm")),
+    ("transcendental", ("exp", "log", "sigmoid", "tanh", "elu", "sin", "cos", "sqrt", "pow")),
+)
+
+
+def profile_official(run, steps: int) -> dict:
+  """Self CPU milliseconds per call of ``run`` under ``torch.profiler``, by op and by family."""
+  import collections  # pylint: disable=import-outside-toplevel
+  from torch import profiler  # pylint: disable=import-outside-toplevel
+  with profiler.profile(activities=[profiler.ProfilerActivity.CPU]) as prof:
+    for _ in range(steps):
+      run()
+  by_op, by_family = collections.Counter(), collections.Counter()
+  for evt in prof.key_averages():
+    ms = evt.self_cpu_time_total / 1e3 / steps
+    by_op[evt.key] += ms
+    low = evt.key.lower()
+    fam = next((f for f, keys in _TORCH_FAMILIES if any(k.lower() in low for k in keys)),
+               "elementwise and other")
+    by_family[fam] += ms
+  return {"by_family": dict(by_family.most_common()), "top_ops": dict(by_op.most_common(25))}
+
+
+def peak_rss_bytes() -> int:
+  import resource  # pylint: disable=import-outside-toplevel
+  return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def run_official(args) -> dict:
+  """This process times the official side (``--side official``)."""
   import numpy as np  # pylint: disable=import-outside-toplevel
   import torch  # pylint: disable=import-outside-toplevel
   from torch import nn  # pylint: disable=import-outside-toplevel
@@ -232,6 +302,7 @@ def main(argv=None) -> int:
   train, nets = import_official_trainer(args.official_repo, args.config, shims)
   tr = build_trainer(train, nets, args.height, args.width, args.batch_size, args.seed)
   inputs = random_inputs(args.height, args.width, args.batch_size, args.seed)
+  loss = None
 
   def step():
     _, losses = tr.process_batch(dict(inputs))
@@ -242,6 +313,8 @@ def main(argv=None) -> int:
     tr.model_optimizer.step()
     return float(losses["loss"])
 
+  if args.mode != "step":
+    step = official_inference(tr, nets, args.mode, args.height, args.width, args.seed)
   ours = our_step(args.height, args.width, args.batch_size) if args.alternate else None
   for _ in range(2):
     step()
@@ -259,24 +332,123 @@ def main(argv=None) -> int:
       else:
         ours()
         our_walls.append(time.time() - t0)
-    line = f"step {i + 1}/{args.steps}: official {walls[-1]:.3f} s"
+    line = f"{args.mode} {i + 1}/{args.steps}: official {walls[-1]:.3f} s"
     if ours:
       line += f", ours {our_walls[-1]:.3f} s"
     print(line, file=sys.stderr, flush=True)
   sec = float(np.median(walls))
+  what = {"step": "train.Trainer.process_batch + backward + clip + AdamW",
+          "single": "DepthDecoder(DepthEncoder(frame)), batch 1, no_grad",
+          "multi": "IFRNet-S flows + 3 encoder calls + FusionModule + decoder, batch 1, no_grad"}
   result = {
-      "implementation": "official PyTorch (train.Trainer.process_batch + backward + clip + AdamW)",
+      "implementation": f"official PyTorch ({what[args.mode]})", "mode": args.mode,
       "config": args.config, "height": args.height, "width": args.width,
-      "batch_size": args.batch_size, "vfi_size": "large", "backbone": "ResNet18",
-      "device_kind": "cpu", "torch": torch.__version__, "threads": torch.get_num_threads(),
-      "sec_per_step": round(sec, 4), "samples_per_sec": round(args.batch_size / sec, 3),
+      "batch_size": args.batch_size if args.mode == "step" else 1,
+      "vfi_size": "large" if args.mode == "step" else ("small" if args.mode == "multi" else None),
+      "backbone": "ResNet18", "device_kind": "cpu", "torch": torch.__version__,
+      "threads": torch.get_num_threads(), "sec_per_step": round(sec, 4),
+      "samples_per_sec": round((args.batch_size if args.mode == "step" else 1) / sec, 3),
       "step_times": [round(t, 4) for t in walls],
-      "cpu_sec_per_step": round(float(np.median(cpus)), 4), "loss": loss, "shims": shims,
+      "cpu_sec_per_step": round(float(np.median(cpus)), 4), "peak_memory_bytes": peak_rss_bytes(),
+      "peak_memory_kind": "host peak RSS", "shims": shims,
   }
+  if args.mode == "step":
+    result["loss"] = loss
+  if args.profile:
+    result["profile_ms_per_call"] = profile_official(step, args.profile)
+    total = sum(result["profile_ms_per_call"]["by_family"].values())
+    print(f"\nofficial {args.mode}, self CPU ms per call (torch.profiler, {args.profile} calls)",
+          file=sys.stderr)
+    for fam, ms in result["profile_ms_per_call"]["by_family"].items():
+      print(f"| {fam} | {ms:.1f} | {100 * ms / total:.1f}% |", file=sys.stderr)
   if ours:
     result["ours_sec_per_step"] = round(float(np.median(our_walls)), 4)
     result["ours_step_times"] = [round(t, 4) for t in our_walls]
     result["ours_over_official"] = round(float(np.median(np.array(our_walls) / np.array(walls))), 4)
+  return result
+
+
+def _child(cmd, what: str) -> dict:
+  """Runs one benchmark process and returns its JSON output."""
+  import subprocess  # pylint: disable=import-outside-toplevel
+  import tempfile  # pylint: disable=import-outside-toplevel
+  with tempfile.TemporaryDirectory() as tmp:
+    out = os.path.join(tmp, "result.json")
+    proc = subprocess.run(cmd + ["--output", out], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True, check=False)
+    if proc.returncode != 0 or not os.path.isfile(out):
+      tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
+      raise SystemExit(f"error: the {what} benchmark process failed (exit {proc.returncode}):\n{tail}")
+    with open(out) as f:
+      return json.load(f)
+
+
+def run_both(args) -> dict:
+  """Separate processes, interleaved: official, ours, official, ours, ..."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  here = os.path.dirname(os.path.abspath(__file__))
+  official_cmd = [sys.executable, os.path.abspath(__file__), "--side", "official",
+                  "--official_repo", args.official_repo, "--config", args.config,
+                  "--mode", args.mode, "--height", str(args.height), "--width", str(args.width),
+                  "--batch_size", str(args.batch_size), "--steps", str(args.steps),
+                  "--threads", str(args.threads), "--seed", str(args.seed)]
+  ours_cmd = [sys.executable, os.path.join(here, "benchmark.py"), "--mode", args.mode,
+              f"--config.height={args.height}", f"--config.width={args.width}",
+              f"--steps={args.steps}"]
+  if args.mode == "step":
+    ours_cmd.append(f"--config.batch_size={args.batch_size}")
+  runs = {"official": [], "ours": []}
+  for r in range(args.rounds):
+    for side, cmd in (("official", official_cmd), ("ours", ours_cmd)):
+      res = _child(cmd, side)
+      runs[side].append(res)
+      print(f"round {r + 1}/{args.rounds} {side}: {res['sec_per_step']:.4f} s, peak "
+            f"{res['peak_memory_bytes'] / 2**30:.2f} GiB", file=sys.stderr, flush=True)
+  summary = {"mode": args.mode, "height": args.height, "width": args.width,
+             "batch_size": args.batch_size if args.mode == "step" else 1, "rounds": args.rounds,
+             "order": "official, ours, ... (one process each)"}
+  for side, results in runs.items():
+    secs = [res["sec_per_step"] for res in results]
+    summary[side] = {"sec_per_step": round(float(np.median(secs)), 4), "per_process": secs,
+                     "peak_memory_bytes": max(res["peak_memory_bytes"] for res in results),
+                     "compile_s": [res.get("compile_s") for res in results if "compile_s" in res]}
+  summary["official_over_ours"] = round(summary["official"]["sec_per_step"]
+                                        / summary["ours"]["sec_per_step"], 3)
+  summary["runs"] = runs
+  return summary
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--official_repo", required=True, help="a checkout of LiuJF1226/Mono-ViFI")
+  parser.add_argument("--config", default="configs/resnet18/ResNet18_KITTI_MR.txt",
+                      help="official config file, relative to the checkout")
+  parser.add_argument("--mode", choices=("step", "single", "multi"), default="step",
+                      help="the train step, or single-/multi-frame inference at batch 1")
+  parser.add_argument("--height", type=int, default=96)
+  parser.add_argument("--width", type=int, default=320)
+  parser.add_argument("--batch_size", type=int, default=2, help="train-step batch size")
+  parser.add_argument("--steps", type=int, default=5, help="timed calls per process")
+  parser.add_argument("--rounds", type=int, default=2,
+                      help="processes per side with --side both, interleaved")
+  parser.add_argument("--side", choices=("both", "official"), default="both",
+                      help="both sides in separate processes, or only the official one here")
+  parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+  parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--alternate", action="store_true",
+                      help="alternate with our jitted step in this process (needs JAX)")
+  parser.add_argument("--profile", type=int, default=0,
+                      help="with --side official: also profile this many calls (torch.profiler) "
+                           "and report self CPU time by op family")
+  parser.add_argument("--output", default="", help="write the results here as JSON")
+  args = parser.parse_args(argv)
+  args.official_repo = check_checkout(args.official_repo)
+  if args.alternate and args.mode != "step":
+    raise SystemExit("error: --alternate times the train step only (--mode step)")
+  if args.side == "official" or args.alternate:
+    result = run_official(args)
+  else:
+    result = run_both(args)
   print(json.dumps(result, indent=2))
   if args.output:
     with open(args.output, "w") as f:

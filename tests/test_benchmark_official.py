@@ -41,3 +41,24 @@ def test_random_inputs_have_the_official_keys_and_a_valid_affine_view():
   assert cons[:, :, :y0].sum() == 0 and cons[:, :, y0 + bh:].sum() == 0
   assert cons[:, :, :, :x0].sum() == 0 and cons[:, :, :, x0 + bw:].sum() == 0
   assert cons.sum() > 0
+
+
+def test_alternate_is_for_the_train_step_only(tmp_path):
+  (tmp_path / "networks").mkdir()
+  (tmp_path / "train.py").write_text("")
+  with pytest.raises(SystemExit, match="--alternate"):
+    benchmark_official.main(["--official_repo", str(tmp_path), "--mode", "single", "--alternate"])
+
+
+def test_torch_families_name_the_ops_of_a_profile():
+  conv = torch.nn.Conv2d(3, 4, 3)
+  x = torch.rand(1, 3, 8, 8, requires_grad=True)
+
+  def run():
+    torch.nn.functional.interpolate(conv(x), scale_factor=2, mode="bilinear").sum().backward()
+
+  prof = benchmark_official.profile_official(run, 2)
+  fams = prof["by_family"]
+  assert fams.get("convolution (forward)", 0) > 0
+  assert fams.get("convolution (backward)", 0) > 0
+  assert fams.get("upsample / interpolate", 0) > 0
