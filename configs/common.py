@@ -1,44 +1,69 @@
 """The fields every Mono-ViFI depth run has, with the official defaults.
 
 Every config file builds on ``base_config()`` and changes what its setting
-changes. Fields (all overridable as ``--config.<field>=<value>``):
-
-* data: ``dataset.name`` (``synthetic``, ``kitti``, ``cityscapes``, ``folder``),
-  ``dataset.store_dir`` (a frame store built by ``experiments/build_dataset.py``),
-  ``dataset.data_dir`` / ``dataset.synthetic_config`` (the built-in world),
-  ``dataset.train_split`` / ``dataset.test_split``; ``height``, ``width``
-  (multiples of 32); ``batch_size`` (global, over all hosts and devices).
-* model: ``backbone``; ``vfi_size`` of the frozen teacher used in training
-  (IFRNet-L in every official config) and ``vfi_weights`` (a pretrained
-  directory from ``experiments/train_vfi.py`` or ``mono_vifi_jax.convert``);
-  ``eval_vfi_size`` / ``eval_vfi_weights`` for evaluation (IFRNet-S officially);
-  ``init_weights`` (ImageNet-converted encoders, or a previous run's weights);
-  ``pretrain_vfi`` / ``pretrain_vfi_steps``: without ``vfi_weights``, first
-  pre-train the teacher on the same data (the demo);
-  ``use_pi`` (the paper's π in the flow encoding; off = the official code).
-* optimisation: AdamW ``lr``, ``weight_decay``; ``num_epochs`` with a ×0.1 step
-  decay at each of ``decay_epochs``; ``clip_norm``; ``encoder_double_update``
-  (reproduces the official optimiser seeing the shared encoder twice; README);
-  ``warmup_monocular_steps`` / ``warmup_lr`` (not official, 0 = off): train the
-  first steps on the monocular objective alone (``mono_vifi.monocular_losses``),
-  for networks that start from scratch rather than from ImageNet weights;
-  ``warmup_depth_lr_scale`` (not official, 1 = off): the depth decoder's
-  learning rate during that warm-up, as a multiple of ``warmup_lr``;
-  ``warmup_init_multi_from_single`` (not official): at the end of that warm-up,
-  start the multi-frame decoder and fusion as a copy of the single-frame model
-  (``mono_vifi.multi_from_single``).
-  ``init_pose_translation`` (not official, empty = off): a fresh pose decoder
-  starts as this constant motion (``models.pose.constant_motion_params``), a
-  prior for from-scratch runs.
-* loss: ``lamda`` (depth consistency), ``smoothness_weight``, ``use_affine``.
-* augmentation: ``shared_color_jitter`` (False = per-image draws, as the
-  official code with torchvision ≥ 0.8).
-* run: ``seed``, ``total_steps`` (> 0 overrides ``num_epochs``), ``log_every``,
-  ``checkpoint_every``, ``keep_checkpoints``, ``eval_every_epochs``, ``eval_every_steps`` (0: off),
-  ``num_vis``, ``num_workers``, ``dtype`` (``float32`` or ``bfloat16`` compute).
+changes. Every field is overridable as ``--config.<field>=<value>``;
+``FIELD_HELP`` says what each one means (``experiments/train.py
+--print_config`` prints them beside the resolved values).
 """
 
 import ml_collections
+
+FIELD_HELP = {
+    "name": "the run's name (recorded in the exported weights)",
+    "seed": "the seed of initialisation, data order and every augmentation draw; may change on "
+            "resume",
+    "dataset.name": "synthetic, kitti, cityscapes or folder",
+    "dataset.store_dir": "a frame store built by experiments/build_dataset.py",
+    "dataset.data_dir": "where the built-in synthetic world is built (empty: <workdir>/data)",
+    "dataset.synthetic_config": "the synthetic world's size: tiny or small",
+    "dataset.train_split": "the store's split to train on",
+    "dataset.test_split": "the store's split to evaluate on",
+    "height": "network input height in pixels (a multiple of 32)",
+    "width": "network input width in pixels (a multiple of 32)",
+    "batch_size": "global batch, over every host and device",
+    "backbone": "depth/pose encoder: resnet18, resnet50, litemono or dhrnet",
+    "vfi_size": "the frozen training teacher: IFRNet small or large (large in every official "
+                "config)",
+    "vfi_weights": "the teacher's pretrained directory (experiments/train_vfi.py or "
+                   "mono_vifi_jax.convert)",
+    "allow_random_vfi": "train with an untrained teacher (a smoke test only)",
+    "pretrain_vfi": "with vfi_weights empty: pre-train the teacher in <workdir>/vfi first",
+    "pretrain_vfi_steps": "steps of that pre-training (0: configs/vfi.py:synthetic's)",
+    "eval_vfi_size": "the teacher used at evaluation (IFRNet small officially)",
+    "eval_vfi_weights": "its pretrained directory (empty: the training teacher, if the size fits)",
+    "init_weights": "a pretrained directory to start networks from (ImageNet encoders, or a run's "
+                    "weights)",
+    "use_pi": "the paper's pi in the Fourier flow encoding (off: the official code)",
+    "lr": "AdamW learning rate; may change on resume",
+    "weight_decay": "AdamW decoupled weight decay",
+    "num_epochs": "epochs of training (when total_steps <= 0)",
+    "decay_epochs": "epochs at which the rate is multiplied by 0.1",
+    "clip_norm": "gradient clipping norm (the official 5)",
+    "encoder_double_update": "update the shared encoder twice a step, as the official optimiser "
+                             "that lists it twice",
+    "warmup_monocular_steps": "not official: first steps on the monocular objective alone (0: off)",
+    "warmup_lr": "their learning rate; may change on resume",
+    "warmup_depth_lr_scale": "not official: the depth decoder's warm-up rate, as a multiple of "
+                             "warmup_lr",
+    "warmup_init_multi_from_single": "not official: at the warm-up's end the multi-frame decoder "
+                                     "and fusion start as the single-frame model",
+    "init_pose_translation": "not official: (tx, ty, tz), a fresh pose decoder's constant motion "
+                             "(empty: off)",
+    "lamda": "weight of the triplet depth-consistency loss",
+    "smoothness_weight": "edge-aware smoothness weight",
+    "use_affine": "affine (resize-crop + rotation) augmentation and its consistency terms",
+    "shared_color_jitter": "one colour-jitter draw for all frames of a sample (False: per image, "
+                           "as the official code with torchvision >= 0.8)",
+    "total_steps": "steps of training (> 0 overrides num_epochs); may change on resume",
+    "log_every": "steps between logged rows; may change on resume",
+    "checkpoint_every": "steps between checkpoints; may change on resume",
+    "keep_checkpoints": "how many recent checkpoints are kept",
+    "eval_every_epochs": "epochs between evaluations on the test split",
+    "eval_every_steps": "steps between evaluations (0: off)",
+    "num_vis": "test pictures drawn at the end",
+    "num_workers": "host threads that assemble batches (0: one per core)",
+    "dtype": "compute dtype: float32 or bfloat16",
+}
 
 
 def base_config() -> ml_collections.ConfigDict:

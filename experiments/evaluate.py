@@ -206,8 +206,12 @@ def _write_vis(out_dir: str, tag: str, sample: Sample, disp: np.ndarray, err: np
   visualize.save_png(os.path.join(out_dir, f"{tag}_disp.png"), disp_png)
   visualize.save_png(os.path.join(out_dir, f"{tag}_error.png"), err_png)
   image = sample["frames"][1]
-  visualize.save_png(os.path.join(out_dir, f"{tag}_panel.png"),
-                     visualize.panels([image, disp_png, err_png], axis=0))
+  width = visualize.to_uint8_image(image).shape[1]
+  visualize.save_png(os.path.join(out_dir, f"{tag}_panel.png"), visualize.panels([
+      visualize.titled(image, "input frame"),
+      visualize.titled(disp_png, "predicted disparity"),
+      visualize.titled(err_png, "Abs Rel error"),
+      visualize.depth_colorbar(width), visualize.error_colorbar(width)], axis=0, gap=2))
 
 
 def evaluate_dataset(predictor: Predictor, dataset: str, samples: Iterable[Sample], total: int,

@@ -2,7 +2,9 @@
 
 Layout of a workdir::
 
-    <workdir>/config.json        the run's config (written once, checked on resume)
+    <workdir>/config.json        the run's config (checked on resume; paths inside the
+                                 workdir stored relative to it)
+    <workdir>/config_history.jsonl  the fields a resume changed (``RESUME_OVERRIDES``)
     <workdir>/checkpoints/<step>/  Orbax checkpoints of the train state, the last k kept
 
 A checkpoint is written atomically by Orbax (a step directory only appears once
@@ -14,7 +16,7 @@ the state restores the run exactly.
 
 import json
 import os
-from typing import Any, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import jax
 import orbax.checkpoint as ocp
@@ -61,31 +63,90 @@ class Checkpointer:
     self._manager.close()
 
 
-def save_config(workdir: str, config_dict: Mapping[str, Any],
-                may_differ=("total_steps", "num_epochs", "log_every", "checkpoint_every",
-                            "eval_every_epochs", "num_vis")) -> None:
-  """Writes ``<workdir>/config.json``; on resume, checks nothing essential changed.
+# Fields a resumed run may change. The cadence fields change nothing that is
+# computed; ``lr``, ``warmup_lr`` and ``seed`` change the run from the restored
+# step on (the rate of every later step; the data order and augmentation draws,
+# which are functions of (seed, step)), which is what the advice of a NaN stop
+# asks for. Every change is appended to ``<workdir>/config_history.jsonl``.
+RESUME_OVERRIDES = ("total_steps", "num_epochs", "log_every", "checkpoint_every",
+                    "eval_every_epochs", "eval_every_steps", "num_vis", "num_workers",
+                    "keep_checkpoints", "lr", "warmup_lr", "seed")
+HISTORY_FILE = "config_history.jsonl"
+
+
+def _portable(value: Any, workdir: str) -> Any:
+  """``value`` with every string path inside ``workdir`` made relative to it (recursively)."""
+  if isinstance(value, dict):
+    return {k: _portable(v, workdir) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [_portable(v, workdir) for v in value]
+  if isinstance(value, str) and os.path.isabs(value):
+    rel = os.path.relpath(value, workdir)
+    if rel != os.pardir and not rel.startswith(os.pardir + os.sep):
+      return rel
+  return value
+
+
+def _as_saved(config_dict: Mapping[str, Any], root: str) -> Dict[str, Any]:
+  return _portable(json.loads(json.dumps(dict(config_dict), default=str)), os.path.abspath(root))
+
+
+def config_changes(workdir: str, config_dict: Mapping[str, Any],
+                   may_differ: Sequence[str] = RESUME_OVERRIDES,
+                   root: Optional[str] = None) -> Dict[str, Tuple[Any, Any]]:
+  """Checks ``config_dict`` against the workdir's ``config.json`` without writing anything.
+
+  Paths inside ``root`` are compared relative to it, so a moved workdir still
+  resumes.
 
   Args:
     workdir: the run directory.
     config_dict: the config as plain JSON-able data.
     may_differ: top-level keys that may change between a run and its resume.
+    root: the directory that paths are stored relative to (default: ``workdir``;
+      a run nested in another one's workdir passes that one).
+
+  Returns:
+    ``{key: (saved, current)}`` of the allowed changes (empty for a new workdir).
 
   Raises:
-    ValueError: naming every key whose value differs from the saved config.
+    ValueError: naming every other key whose value differs from the saved config.
   """
-  os.makedirs(workdir, exist_ok=True)
   path = os.path.join(workdir, CONFIG_FILE)
-  if os.path.exists(path):
-    with open(path) as f:
-      saved = json.load(f)
-    current = json.loads(json.dumps(config_dict, default=str))
-    changed = sorted(k for k in set(saved) | set(current)
-                     if k not in may_differ and saved.get(k) != current.get(k))
-    if changed:
-      details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
-      raise ValueError(f"{path}: this workdir holds a run with a different config ({details}). "
-                       "Use a new --workdir, or the original config to resume.")
+  if not os.path.exists(path):
+    return {}
+  with open(path) as f:
+    saved = json.load(f)
+  current = _as_saved(config_dict, root or workdir)
+  changed = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+  refused = [k for k in changed if k not in may_differ]
+  if refused:
+    details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in refused)
+    raise ValueError(f"{path}: this workdir holds a run with a different config ({details}). "
+                     "Use a new --workdir, or the original config to resume (a resume may change "
+                     f"only {', '.join(may_differ)}).")
+  return {k: (saved.get(k), current.get(k)) for k in changed}
+
+
+def save_config(workdir: str, config_dict: Mapping[str, Any],
+                may_differ: Sequence[str] = RESUME_OVERRIDES, step: Optional[int] = None,
+                root: Optional[str] = None) -> None:
+  """Writes ``<workdir>/config.json`` after ``config_changes`` has checked it.
+
+  Allowed changes are appended to ``<workdir>/config_history.jsonl`` as
+  ``{"step": step, "changes": {key: [old, new]}}`` (``step``: the step the run
+  resumes from, when known).
+
+  Raises:
+    ValueError: as ``config_changes``, before anything is written.
+  """
+  changes = config_changes(workdir, config_dict, may_differ, root)
+  os.makedirs(workdir, exist_ok=True)
+  if changes:
+    with open(os.path.join(workdir, HISTORY_FILE), "a") as f:
+      f.write(json.dumps({"step": step, "changes": {k: list(v) for k, v in changes.items()}},
+                         default=str) + "\n")
+  path = os.path.join(workdir, CONFIG_FILE)
   with open(path + ".tmp", "w") as f:
-    json.dump(config_dict, f, indent=2, sort_keys=True, default=str)
+    json.dump(_as_saved(config_dict, root or workdir), f, indent=2, sort_keys=True)
   os.replace(path + ".tmp", path)

@@ -160,6 +160,63 @@ def get_backbone(name: str) -> Backbone:
   return BACKBONES[key]
 
 
+def _state_dict_keys(state_dict: Mapping[str, Any], ignore: Sequence[str]) -> set:
+  prefix = _strip_data_parallel(state_dict)
+  patterns = [re.compile(p) for p in ignore]
+  keys = {k[len(prefix):] for k in state_dict if k.startswith(prefix)}
+  return {k for k in keys if not any(p.search(k) for p in patterns)}
+
+
+def _key_overlap(obj: Mapping[str, Any], height: int, width: int) -> Dict[str, float]:
+  """``{backbone: Jaccard overlap}`` of the checkpoint encoder's keys with each
+  backbone's encoder (1.0: exactly its keys); empty without an encoder."""
+  encoder = obj.get("encoder", obj.get("encoder_mf")) if isinstance(obj, Mapping) else None
+  if not isinstance(encoder, Mapping):
+    return {}
+  out = {}
+  for name, spec in sorted(BACKBONES.items()):
+    try:
+      template = spec.encoder(height, width)
+    except ValueError:
+      continue
+    patterns = [re.compile(p) for p in spec.encoder_ignore]
+    want = {weights.torch_key(c, p, l) for (c, p, l) in weights.flat_variables(template)}
+    want = {k for k in want if not any(p.search(k) for p in patterns)}
+    got = _state_dict_keys(encoder, spec.encoder_ignore)
+    out[name] = len(got & want) / max(len(got | want), 1)
+  return out
+
+
+def backbones_fitting(obj: Mapping[str, Any], height: int = DEFAULT_SIZE[0],
+                      width: int = DEFAULT_SIZE[1]) -> List[str]:
+  """The ``BACKBONES`` whose depth encoder has exactly the keys of the checkpoint's
+  ``encoder`` (or ``encoder_mf``); empty when there is no encoder or none fits."""
+  return [name for name, overlap in _key_overlap(obj, height, width).items() if overlap == 1.0]
+
+
+def resolve_backbone(obj: Mapping[str, Any], backbone: Optional[str], source: str,
+                     height: int = DEFAULT_SIZE[0], width: int = DEFAULT_SIZE[1]) -> str:
+  """``backbone`` checked against the encoder's keys; when None, the backbone they fit
+  (or, when they fit none exactly, the closest, whose conversion then lists every
+  key at fault; ``resnet18`` without an encoder).
+
+  Raises:
+    ConversionError: in one line, when the keys fit another backbone than ``backbone``.
+  """
+  overlap = _key_overlap(obj, height, width)
+  fits = [name for name, o in overlap.items() if o == 1.0]
+  if backbone is None:
+    if fits:
+      return fits[0]
+    return max(overlap, key=overlap.get) if overlap else "resnet18"
+  name = backbone.lower()
+  get_backbone(name)
+  if fits and name not in fits:
+    raise ConversionError(f"{source}: the encoder's keys fit --backbone {fits[0]}, not "
+                          f"--backbone {name}")
+  return name
+
+
 # --------------------------------------------------------------------------- reading files
 
 
@@ -452,7 +509,7 @@ def summary(networks: Mapping[str, Any], header: str) -> str:
 # --------------------------------------------------------------------------- command line
 
 
-def convert_file(path: str, kind: str, backbone: str = "resnet18", vfi_size: Optional[str] = None,
+def convert_file(path: str, kind: str, backbone: Optional[str] = None, vfi_size: Optional[str] = None,
                  height: Optional[int] = None, width: Optional[int] = None,
                  separate_encoder_mf: bool = False,
                  allow_pickle: bool = False) -> Tuple[Networks, Dict[str, Any], List[str]]:
@@ -463,7 +520,7 @@ def convert_file(path: str, kind: str, backbone: str = "resnet18", vfi_size: Opt
                           "converter_version": CONVERTER_VERSION, "backbone": None,
                           "height": None, "width": None, "vfi_size": None}
   if kind == "depth":
-    get_backbone(backbone)
+    backbone = resolve_backbone(obj, backbone, path, *_size(obj, height, width, path))
     networks = convert_depth_checkpoint(obj, backbone, height, width, source=path,
                                         separate_encoder_mf=separate_encoder_mf)
     h, w = _size(obj, height, width, path)
@@ -484,7 +541,7 @@ def convert_file(path: str, kind: str, backbone: str = "resnet18", vfi_size: Opt
     meta.update(vfi_size=size, height=stored.get("height", height),
                 width=stored.get("width", width))
   elif kind == "imagenet":
-    if backbone.lower() != "resnet18":
+    if (backbone or "resnet18").lower() != "resnet18":
       raise ConversionError(f"--kind imagenet converts torchvision resnet18 weights; got "
                             f"--backbone {backbone}")
     networks = convert_imagenet_resnet18(obj, source=path)
@@ -508,8 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="depth: a Mono-ViFI depth checkpoint; vfi: an IFRNet checkpoint; "
                            "imagenet: torchvision resnet18 ImageNet weights")
   parser.add_argument("--output", required=True, help="directory to create (must not hold weights)")
-  parser.add_argument("--backbone", default="resnet18", type=str.lower, choices=sorted(BACKBONES),
-                      help="depth backbone (official spellings such as ResNet18 work too)")
+  parser.add_argument("--backbone", default=None, type=str.lower, choices=sorted(BACKBONES),
+                      help="depth backbone (official spellings such as ResNet18 work too); "
+                           "default: the one the encoder's keys fit")
   parser.add_argument("--vfi_size", choices=VFI_SIZES,
                       help="IFRNet size for --kind vfi (default: the file's vfi_scale)")
   parser.add_argument("--height", type=int, help="input height, if the file does not record it")

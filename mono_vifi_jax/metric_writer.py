@@ -1,9 +1,15 @@
 """Training logs: JSONL, TensorBoard event files and a console progress bar.
 
 ``MetricWriter`` writes every logged step to ``<workdir>/metrics.jsonl`` (one
-JSON object per line, appended, so a resumed run continues the file) and to
-TensorBoard event files in ``<workdir>/tensorboard`` (via tensorboardX, no
-TensorFlow needed). Only process 0 writes.
+JSON object per line) and to TensorBoard event files in
+``<workdir>/tensorboard`` (via tensorboardX, no TensorFlow needed). Only
+process 0 writes.
+
+On resume from step ``s`` the log continues as if the run had never stopped:
+rows after ``s`` (steps that ran after the restored checkpoint and are run
+again) are cut from ``metrics.jsonl``, and TensorBoard is told to purge its
+events from step ``s + 1`` on, so every step has one row and the curves never
+go back in time.
 """
 
 import json
@@ -15,6 +21,9 @@ from typing import Any, Dict, Mapping, Optional
 import jax
 import numpy as np
 from tqdm.auto import tqdm
+
+
+JSONL = "metrics.jsonl"
 
 
 class NonFiniteError(FloatingPointError):
@@ -33,8 +42,10 @@ def check_finite(metrics: Mapping[str, float], step: int) -> None:
     if not math.isfinite(metrics[name]):
       raise NonFiniteError(f"step {step}: {name} = {metrics[name]} is not finite; nothing was "
                            "saved after the last finite check. "
-                           "Lower the learning rate, check the input data, or resume from the "
-                           "last checkpoint with another seed.")
+                           "Check the input data, or rerun the same command with a lower "
+                           "--config.lr or another --config.seed: a resume may change both "
+                           "(recorded in config_history.jsonl) and continues from the last "
+                           "checkpoint.")
 
 
 class MetricWriter:
@@ -56,9 +67,12 @@ class MetricWriter:
     self._tb = None
     if self.enabled:
       os.makedirs(workdir, exist_ok=True)
-      self._jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
+      path = os.path.join(workdir, JSONL)
+      truncate_jsonl(path, initial_step)
+      self._jsonl = open(path, "a")
       from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
-      self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+      self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"),
+                               purge_step=initial_step + 1 if initial_step > 0 else None)
     self._bar = tqdm(total=total_steps, initial=initial_step, desc=desc, dynamic_ncols=True,
                      disable=not self.enabled, mininterval=1.0)
     self._last_time = time.time()
@@ -99,6 +113,21 @@ class MetricWriter:
       self._jsonl.close()
     if self._tb:
       self._tb.close()
+
+
+def truncate_jsonl(path: str, last_step: int) -> int:
+  """Drops the rows of ``path`` whose step is after ``last_step`` (atomically); returns how many."""
+  if not os.path.exists(path):
+    return 0
+  with open(path) as f:
+    lines = [line for line in f if line.strip()]
+  keep = [line for line in lines if json.loads(line)["step"] <= last_step]
+  if len(keep) == len(lines):
+    return 0
+  with open(path + ".tmp", "w") as f:
+    f.writelines(keep)
+  os.replace(path + ".tmp", path)
+  return len(lines) - len(keep)
 
 
 def read_jsonl(path: str):

@@ -52,8 +52,8 @@ def load_pretrained(directory: str) -> Tuple[Dict[str, Any], Dict[str, Any]]:
   directory = os.path.abspath(directory)
   path = os.path.join(directory, VARIABLES_DIR)
   if not os.path.isdir(path):
-    raise FileNotFoundError(f"{directory} is not a converted-weights directory (no {VARIABLES_DIR}/); "
-                            "create one with `python -m mono_vifi_jax.convert`")
+    raise FileNotFoundError(f"{directory} is not a weights directory (no {VARIABLES_DIR}/); "
+                            + _how_to_make(directory))
   with ocp.StandardCheckpointer() as ckpt:
     networks = ckpt.restore(path)
   meta_path = os.path.join(directory, METADATA_FILE)
@@ -62,3 +62,18 @@ def load_pretrained(directory: str) -> Tuple[Dict[str, Any], Dict[str, Any]]:
     with open(meta_path) as f:
       metadata = json.load(f)
   return networks, metadata
+
+
+def _how_to_make(directory: str) -> str:
+  """The hint for a directory that is not a weights directory: which tool makes one from it."""
+  parts = os.path.normpath(directory).split(os.sep)
+  if "checkpoints" in parts:  # a training checkpoint, or a step of one
+    workdir = os.sep.join(parts[:parts.index("checkpoints")]) or os.sep
+    return ("it is a training checkpoint: export its weights with `python -m "
+            f"mono_vifi_jax.export_weights --workdir {workdir} --output DIR`")
+  if os.path.exists(os.path.join(directory, "checkpoints")):
+    return (f"it is a training workdir: use {os.path.join(directory, 'weights')} (written at the "
+            "end of a run), or export a checkpoint with `python -m mono_vifi_jax.export_weights "
+            f"--workdir {directory} --output DIR`")
+  return ("convert official PyTorch weights with `python -m mono_vifi_jax.convert`, or export a "
+          "training checkpoint with `python -m mono_vifi_jax.export_weights`")

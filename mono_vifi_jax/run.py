@@ -11,6 +11,7 @@
    Abs-Rel error pictures and the loss curves in ``<workdir>/pictures``.
 """
 
+import json
 import os
 import shutil
 from typing import Any, Dict, Mapping, Optional
@@ -19,6 +20,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import metric_writer, pretrained_io, trainer, visualize
 from mono_vifi_jax.data import pipeline as data_pipeline
 from mono_vifi_jax.evaluation import metrics as metrics_lib
@@ -29,13 +31,18 @@ WEIGHTS_DIR = "weights"
 PICTURES_DIR = "pictures"
 
 
-def ensure_teacher(config: ml_collections.ConfigDict, workdir: str) -> ml_collections.ConfigDict:
-  """Returns the config with ``vfi_weights`` set, pre-training IFRNet first if asked."""
+VFI_DIR = "vfi"
+RESULTS_FILE = "results.json"
+
+
+def teacher_config(config: ml_collections.ConfigDict, workdir: str):
+  """``(config, vfi_config)``: with ``config.pretrain_vfi`` and no ``vfi_weights``, the
+  config pointing at the teacher that ``<workdir>/vfi`` will hold and the teacher's
+  pre-training config; otherwise ``(config, None)``. Nothing is written."""
   if config.vfi_weights or not config.pretrain_vfi:
-    return config
+    return config, None
   from configs import vfi as vfi_configs  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
-  vfi_workdir = os.path.join(workdir, "vfi")
   vfi_config = vfi_configs.get_config("synthetic")
   with vfi_config.unlocked():
     vfi_config.vfi_size = config.vfi_size
@@ -53,10 +60,45 @@ def ensure_teacher(config: ml_collections.ConfigDict, workdir: str) -> ml_collec
     else:
       vfi_config.dataset = config.dataset.name
       vfi_config.data_dir = config.dataset.store_dir
-  weights = vfi_training.train_vfi(vfi_config, vfi_workdir)["weights_dir"]
   config = ml_collections.ConfigDict(config.to_dict())
-  config.vfi_weights = weights
+  config.vfi_weights = os.path.join(workdir, VFI_DIR, vfi_training.WEIGHTS_DIR)
+  return config, vfi_config
+
+
+def ensure_teacher(config: ml_collections.ConfigDict, workdir: str) -> ml_collections.ConfigDict:
+  """Returns the config with ``vfi_weights`` set, pre-training IFRNet first if asked
+  (a no-op when ``<workdir>/vfi`` already holds the finished teacher)."""
+  config, vfi_config = teacher_config(config, workdir)
+  if vfi_config is not None:
+    from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
+    weights = vfi_training.train_vfi(vfi_config, os.path.join(workdir, VFI_DIR),
+                                     root=workdir)["weights_dir"]
+    assert os.path.samefile(weights, config.vfi_weights), (weights, config.vfi_weights)
   return config
+
+
+def check_workdir(config: ml_collections.ConfigDict, workdir: str) -> None:
+  """Refuses (``ValueError``) a network size that is not a multiple of 32, and a
+  config that the workdir's run, or its teacher's, would refuse on resume, before
+  anything is written."""
+  data_pipeline.check_size(config.height, config.width)
+  config, vfi_config = teacher_config(config, workdir)
+  ckpt_lib.config_changes(workdir, config.to_dict())
+  if vfi_config is not None:
+    ckpt_lib.config_changes(os.path.join(workdir, VFI_DIR), vfi_config.to_dict(), root=workdir)
+
+
+def finished_run(config: ml_collections.ConfigDict, workdir: str) -> Optional[Dict[str, Any]]:
+  """The saved results of a run in ``workdir`` that has reached its last step, or None."""
+  path = os.path.join(workdir, RESULTS_FILE)
+  if not os.path.exists(path) or not os.path.isdir(os.path.join(workdir, WEIGHTS_DIR)):
+    return None
+  with open(os.path.join(workdir, ckpt_lib.CONFIG_FILE)) as f:
+    saved = json.load(f)
+  if saved.get("total_steps") != config.total_steps or saved.get("num_epochs") != config.num_epochs:
+    return None  # a longer run: train on
+  with open(path) as f:
+    return json.load(f)
 
 
 def variables_from_state(state, vfi: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
@@ -147,30 +189,57 @@ def write_pictures(workdir: str, evaluator: TestSetEvaluator, disps: Mapping[str
   os.makedirs(out_dir, exist_ok=True)
   for i in range(min(num, len(evaluator.gts))):
     gt = evaluator.gts[i]
-    row = [visualize.to_uint8_image(evaluator.frames[i, 1])]
-    for key in ("disp", "disp_mf"):
+    width = evaluator.frames.shape[-2]
+    column = [visualize.titled(evaluator.frames[i, 1], "input frame"),
+              visualize.titled(visualize.colorize_depth(gt, gt > 0), "ground truth")]
+    for key, model in (("disp", "single-frame"), ("disp_mf", "multi-frame")):
       # As the protocols do: resize the scaled disparity to the GT size, then invert.
       scaled = protocols.disp_to_depth(disps[key][i])[0]
       depth = 1.0 / protocols.resize_bilinear(scaled, gt.shape, align_corners=True)
       mask = (gt > 1e-3) & (gt < 80)
       depth = depth * metrics_lib.median_ratio(gt[mask], depth[mask])
-      row.append(visualize.colorize_depth(depth))
-      row.append(visualize.colorize_error(visualize.abs_rel_map(gt, depth, mask)))
-    row.insert(1, visualize.colorize_depth(gt, gt > 0))
-    # Stacked: frame, GT, single-frame depth and error, multi-frame depth and error.
+      column.append(visualize.titled(visualize.colorize_depth(depth),
+                                     f"{model} depth (median-scaled)"))
+      column.append(visualize.titled(visualize.colorize_error(visualize.abs_rel_map(gt, depth, mask)),
+                                     f"{model} Abs Rel error"))
+    column += [visualize.depth_colorbar(width), visualize.error_colorbar(width)]
     visualize.save_png(os.path.join(out_dir, f"test_{i:03d}.png"),
-                       visualize.panels(row, axis=0, gap=2))
+                       visualize.panels(column, axis=0, gap=2))
 
 
 def plot_losses(workdir: str) -> None:
-  rows = metric_writer.read_jsonl(os.path.join(workdir, "metrics.jsonl"))
-  curves = {k: [(r["step"], r[k]) for r in rows if k in r]
-            for k in ("loss", "loss_base", "loss_dc")}
+  rows = metric_writer.read_jsonl(os.path.join(workdir, metric_writer.JSONL))
+  curves = {}
+  for k in ("loss", "loss_base", "loss_dc"):
+    by_step = {r["step"]: r[k] for r in rows if k in r}  # the last row of a step wins
+    curves[k] = sorted(by_step.items())
   visualize.plot_curves(os.path.join(workdir, PICTURES_DIR, "loss_curves.png"), curves)
 
 
-def main(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
+def format_table(summary: Mapping[str, Mapping[str, Any]]) -> str:
+  """The final table (one row per model) of a ``results.json``-style summary."""
+  lines = ["", f"{'model':<26}" + "".join(f"{k:>9}" for k in metrics_lib.METRIC_NAMES)]
+  for name, entry in summary.items():
+    means = entry["metrics"]
+    lines.append(f"{name:<26}" + "".join(
+        f"{float('nan') if means[k] is None else means[k]:9.3f}" for k in metrics_lib.METRIC_NAMES))
+  return "\n".join(lines)
+
+
+def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = False) -> Dict[str, Any]:
+  """Runs (or resumes) the whole job in ``workdir``; returns the final table as JSON.
+
+  A run that has already finished is left as it is (its saved table is
+  printed and returned) unless ``reevaluate``.
+  """
   workdir = os.path.abspath(workdir)
+  check_workdir(config, workdir)
+  done = None if reevaluate else finished_run(config, workdir)
+  if done is not None:
+    print(f"{workdir}: this run is complete (results.json, weights/); nothing was changed. "
+          "Pass --reevaluate to evaluate it again.\n" + format_table(done), flush=True)
+    print(f"trained weights: {os.path.join(workdir, WEIGHTS_DIR)}", flush=True)
+    return done
   config = ensure_teacher(config, workdir)
   evaluator = None
   if config.dataset.name in ("synthetic", "folder"):
@@ -184,7 +253,8 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   state, _ = trainer.train_and_evaluate(config, workdir,
                                         evaluate_fn=evaluate_fn if evaluator else None)
   trained = variables_from_state(state, vfi=state.vfi)
-  export_weights(workdir, trained, config)
+  weights = export_weights(workdir, trained, config)
+  print(f"trained weights: {weights}", flush=True)
   if evaluator is None:
     return {}
 
@@ -201,14 +271,10 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   results["single-frame (untrained)"] = evaluator.score(evaluator.disparities(fresh, "single")["disp"])
   results["constant depth"] = evaluator.score(np.full((len(evaluator.gts), config.height,
                                                        config.width), 0.5, np.float32))
-  lines = ["", f"{'model':<26}" + "".join(f"{k:>9}" for k in metrics_lib.METRIC_NAMES)]
-  for name, acc in results.items():
-    means = acc.means()
-    lines.append(f"{name:<26}" + "".join(f"{means[k]:9.3f}" for k in metrics_lib.METRIC_NAMES))
-  print("\n".join(lines), flush=True)
   summary = {name: acc.to_json() for name, acc in results.items()}
+  print(format_table(summary), flush=True)
   if jax.process_index() == 0:
-    metrics_lib.dump_json(summary, os.path.join(workdir, "results.json"))
+    metrics_lib.dump_json(summary, os.path.join(workdir, RESULTS_FILE))
     write_pictures(workdir, evaluator, disps, config.num_vis)
     plot_losses(workdir)
   return summary

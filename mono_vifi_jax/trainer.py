@@ -130,7 +130,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     (final state, last logged metrics).
   """
   workdir = os.path.abspath(workdir)
-  ckpt_lib.save_config(workdir, config.to_dict())
+  ckpt_lib.config_changes(workdir, config.to_dict())  # refuse a changed config before any write
 
   # Data.
   split = open_dataset(config, workdir, config.dataset.train_split)
@@ -161,6 +161,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   state = ts.replicate(jax.device_get(state), mesh)
 
   checkpointer = ckpt_lib.Checkpointer(workdir, keep=config.keep_checkpoints)
+  ckpt_lib.save_config(workdir, config.to_dict(), step=checkpointer.latest_step())
   if checkpointer.latest_step() is not None:
     state = checkpointer.restore(state)
   start = int(jax.device_get(state.step))

@@ -5,12 +5,12 @@ run ends by writing ``<workdir>/vfi_weights`` (``pretrained_io`` format,
 network ``vfi``), which the depth trainer reads with
 ``pretrained_io.load_pretrained(dir)[0]["vfi"]``.
 
-Optimisation (notes §5.4): AdamW (lr 1e-4, β 0.9/0.999, eps 1e-8, decoupled
+Optimisation (docs/conventions.md §5, §10): AdamW (lr 1e-4, β 0.9/0.999, eps 1e-8, decoupled
 weight decay 1e-2 on every parameter), a cosine learning rate from 1e-4 to
 1e-5 stepped every iteration with ``T_max`` = the total number of steps
 (``CosineAnnealingLR``), and ``clip_grad_norm_(5)`` before every update.
 
-Data (notes §5.4, G24): each sample is a (prev, centre, next) triplet of a
+Data (docs/conventions.md §5): each sample is a (prev, centre, next) triplet of a
 ``pipeline.FrameSplit``; every frame is resized with OpenCV ``INTER_LINEAR`` to
 the configured ``height × width``, then, on the host in NumPy and in this
 order: a random ``crop_height × crop_width`` crop (the same window for the
@@ -556,13 +556,38 @@ def _write_weights(workdir: str, params: Any, config, step: int) -> str:
   shutil.rmtree(tmp, ignore_errors=True)
   pretrained_io.save_pretrained(tmp, {"vfi": {"params": jax.device_get(params)}}, metadata={
       "vfi_size": config.vfi_size, "height": config.height, "width": config.width,
-      "step": int(step), "dataset": config.dataset, "source": "mono_vifi_jax.vfi_training"})
+      "step": int(step), "dataset": config.dataset, "source": "mono_vifi_jax.vfi_training",
+      "config_total_steps": int(config.total_steps), "config_num_epochs": int(config.num_epochs)})
   shutil.rmtree(final, ignore_errors=True)
   os.replace(tmp, final)
   return final
 
 
-def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None) -> Dict[str, Any]:
+def finished_run(workdir: str, config) -> Optional[Dict[str, Any]]:
+  """The result of a finished pre-training in ``workdir`` (weights written at the run's
+  last step, and its evaluation when one was made), or None; reads files only."""
+  weights = os.path.join(os.path.abspath(workdir), WEIGHTS_DIR)
+  meta_path = os.path.join(weights, pretrained_io.METADATA_FILE)
+  if not os.path.exists(meta_path):
+    return None
+  with open(meta_path) as f:
+    meta = json.load(f)
+  if (meta.get("config_total_steps"), meta.get("config_num_epochs")) != (
+      int(config.total_steps), int(config.num_epochs)):
+    return None  # written by a run of another length (or by an older version)
+  step = meta["step"]
+  ev = None
+  eval_path = os.path.join(workdir, EVAL_FILE)
+  if os.path.exists(eval_path):
+    with open(eval_path) as f:
+      ev = json.load(f)
+  elif config.get("eval_split"):
+    return None  # interrupted between the weights and the evaluation
+  return {"state": None, "total_steps": step, "eval": ev, "weights_dir": weights}
+
+
+def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
+              root: Optional[str] = None) -> Dict[str, Any]:
   """Pre-trains IFRNet as configured; resumes automatically from ``workdir``.
 
   Args:
@@ -571,13 +596,20 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None) -> Dict[st
       ``tensorboard/``, and at the end ``vfi_weights/`` and ``eval_vfi.json``.
     stop_at: end this process after step ``stop_at`` (checkpointed), as if it
       were pre-empted; the schedule still spans the full run.
+    root: the directory that ``config.json`` stores paths relative to (default:
+      ``workdir``; the depth trainer's workdir when this is its teacher).
 
   Returns:
     ``{"state": VFITrainState, "total_steps": int, "eval": dict or None,
     "weights_dir": str or None}`` (the last two only when the run completed).
   """
+  checkpoint.config_changes(workdir, config.to_dict(), root=root)  # refuse before any write
+  done = finished_run(workdir, config)
+  if done is not None and stop_at is None:
+    print(f"{workdir}: the IFRNet pre-training is complete ({done['weights_dir']}); nothing was "
+          "changed", flush=True)
+    return done
   os.makedirs(workdir, exist_ok=True)
-  checkpoint.save_config(workdir, config.to_dict())
   train_split, eval_split = open_splits(config, workdir)
   mesh = make_mesh()
   n_dev = mesh.devices.size
@@ -598,6 +630,7 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None) -> Dict[st
 
   ckpt = checkpoint.Checkpointer(workdir, keep=config.keep_checkpoints)
   latest = ckpt.latest_step()
+  checkpoint.save_config(workdir, config.to_dict(), step=latest, root=root)
   if latest is None:
     if config.init_weights:
       params = load_init_params(config.init_weights, config.vfi_size)

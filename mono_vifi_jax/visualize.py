@@ -131,6 +131,60 @@ def panels(images: Sequence[np.ndarray], axis: int = 1, gap: int = 0) -> np.ndar
   return np.concatenate(out, axis=axis)
 
 
+def _text_scale(height: int) -> Tuple[float, int]:
+  """cv2 font scale and thickness for text ``height`` pixels tall."""
+  scale = max(height, 8) / 30.0
+  return scale, max(1, int(round(scale * 1.5)))
+
+
+def text_strip(width: int, text: str, height: Optional[int] = None,
+               align: str = "left") -> np.ndarray:
+  """A white ``[height, width, 3]`` uint8 strip with ``text`` in black (shrunk to fit)."""
+  height = height or max(12, int(round(width / 20)))
+  strip = np.full((height, width, 3), 255, np.uint8)
+  font = cv2.FONT_HERSHEY_SIMPLEX
+  scale, thick = _text_scale(height)
+  (tw, th), _ = cv2.getTextSize(text, font, scale, thick)
+  if tw > width - 4:  # shrink to fit
+    scale *= (width - 4) / tw
+    thick = max(1, int(round(scale * 1.5)))
+    (tw, th), _ = cv2.getTextSize(text, font, scale, thick)
+  x = {"left": 2, "center": (width - tw) // 2, "right": width - tw - 2}[align]
+  cv2.putText(strip, text, (max(x, 0), (height + th) // 2), font, scale, (0, 0, 0), thick,
+              cv2.LINE_AA)
+  return strip
+
+
+def titled(img: np.ndarray, title: str) -> np.ndarray:
+  """``img`` (uint8 RGB) with a white title strip above it."""
+  img = to_uint8_image(img)
+  return np.concatenate([text_strip(img.shape[1], title), img], axis=0)
+
+
+def colorbar(width: int, cmap: str, left: str, right: str, middle: str = "") -> np.ndarray:
+  """A horizontal colour bar of ``cmap`` from its low end (left) to its high end (right),
+  with three labels beneath: ``[bar + labels, width, 3]`` uint8."""
+  bar_h = max(6, int(round(width / 40)))
+  ramp = np.tile(np.linspace(0.0, 1.0, width)[None], (bar_h, 1))
+  bar = (matplotlib.colormaps[cmap](ramp)[..., :3] * 255.0 + 0.5).astype(np.uint8)
+  labels = text_strip(width, left)
+  for text, align in ((middle, "center"), (right, "right")):
+    if text:
+      other = text_strip(width, text, height=labels.shape[0], align=align)
+      labels = np.minimum(labels, other)  # black text over white: overlay by minimum
+  return np.concatenate([bar, labels], axis=0)
+
+
+def depth_colorbar(width: int) -> np.ndarray:
+  """The key of ``colorize_depth``: far (low disparity) to near, per image."""
+  return colorbar(width, DISP_CMAP, "far", "near", "depth")
+
+
+def error_colorbar(width: int, vmax: float = ERROR_VMAX) -> np.ndarray:
+  """The key of ``colorize_error``: Abs Rel 0 to ``vmax`` (saturating); black = no GT."""
+  return colorbar(width, ERROR_CMAP, "0", f">={vmax:g}", "Abs Rel")
+
+
 def save_png(path: PathLike, img: np.ndarray) -> str:
   """Writes an RGB (or grey) image as PNG; returns the path."""
   path = os.fspath(path)

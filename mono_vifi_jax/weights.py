@@ -39,7 +39,7 @@ class ConversionError(ValueError):
   """Raised with every missing, unexpected and mis-shaped key listed."""
 
 
-def _flat(variables: Mapping[str, Any]) -> Dict[Tuple[str, str, str], Tuple[Tuple[str, ...], Any]]:
+def flat_variables(variables: Mapping[str, Any]) -> Dict[Tuple[str, str, str], Tuple[Tuple[str, ...], Any]]:
   """{(collection, dotted module path, leaf): (nested Flax path, array)}.
 
   Module names may themselves contain dots (``"decoder.0"``); the dotted path
@@ -115,7 +115,7 @@ def torch_to_flax(state_dict: Mapping[str, Any], template: Mapping[str, Any],
     ConversionError: listing every missing, unexpected or mis-shaped key.
   """
   patterns = [re.compile(p) for p in ignore]
-  flat_t = _flat(template)
+  flat_t = flat_variables(template)
   by_key = {}
   for (collection, path, leaf), (_, value) in flat_t.items():
     key = torch_key(collection, path, leaf)
@@ -161,7 +161,7 @@ def torch_to_flax(state_dict: Mapping[str, Any], template: Mapping[str, Any],
 def flax_to_torch(variables: Mapping[str, Any], prefix: str = "") -> Dict[str, np.ndarray]:
   """The inverse of ``torch_to_flax``: a state dict with PyTorch layouts (numpy)."""
   return {prefix + torch_key(c, p, l): np.ascontiguousarray(_to_torch(l, to_numpy(v)))
-          for (c, p, l), (_, v) in _flat(variables).items()}
+          for (c, p, l), (_, v) in flat_variables(variables).items()}
 
 
 def merge(*variable_dicts: Optional[Mapping[str, Any]]) -> Variables:

@@ -33,6 +33,12 @@ def test_depth_checkpoint_of_other_backbones(name):
     assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
     for a, c in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
       np.testing.assert_array_equal(a, c)
+  # Without --backbone the encoder's keys tell it; a wrong one is one line.
+  assert convert.backbones_fitting(ckpt) == [name]
+  assert convert.resolve_backbone(ckpt, None, "x.pth") == name
+  with pytest.raises(weights.ConversionError,
+                     match=rf"^x.pth: the encoder's keys fit --backbone {name}, not --backbone resnet18$"):
+    convert.resolve_backbone(ckpt, "resnet18", "x.pth")
   # The official spelling of the backbone works too, and a wrong key is reported.
   del ckpt["depth"][next(iter(ckpt["depth"]))]
   with pytest.raises(weights.ConversionError, match="missing"):

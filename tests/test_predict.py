@@ -6,6 +6,7 @@ once for the whole file (with XLA's optimisations off: compile time dominates).
 
 import importlib.util
 import json
+import os
 import pathlib
 
 import cv2
@@ -200,8 +201,15 @@ def test_wrong_architecture_is_one_clear_message(tmp_path, variables):
       {"encoder": variables["encoder"]["batch_stats"]}, variables["vfi"])
   assert set(state) == {"encoder", "depth", "vfi"} and "batch_stats" in state["encoder"]
   assert Predictor(state, model="single", height=H, width=W).outputs == ("disp",)
-  with pytest.raises(FileNotFoundError, match="not a converted-weights directory"):
+  with pytest.raises(FileNotFoundError, match="not a weights directory .*mono_vifi_jax.convert"):
     Predictor(tmp_path / "nothing")
+  # A training checkpoint (or its workdir) points at the export tool instead.
+  os.makedirs(tmp_path / "run" / "checkpoints" / "10")
+  with pytest.raises(FileNotFoundError, match=r"training checkpoint: export its weights with "
+                     r"`python -m mono_vifi_jax.export_weights --workdir .*run --output DIR`"):
+    Predictor(tmp_path / "run" / "checkpoints" / "10")
+  with pytest.raises(FileNotFoundError, match=r"training workdir: use .*run/weights"):
+    Predictor(tmp_path / "run")
   with pytest.raises(ValueError, match="network size is unknown"):
     Predictor(variables, model="single")
   with pytest.raises(ValueError, match="multiples of 32"):
@@ -428,6 +436,24 @@ def test_error_map_colours_use_a_fixed_scale():
   np.testing.assert_array_equal(rgb[0, 1], hi)
   np.testing.assert_array_equal(rgb[0, 2], hi)  # saturates: the scale does not follow the data
   np.testing.assert_array_equal(rgb[0, 3], visualize.INVALID_COLOR)
+
+
+def test_titles_and_colour_bars():
+  img = np.zeros((64, 192, 3), np.uint8)
+  out = visualize.titled(img, "single-frame depth")
+  strip = out[:-64]
+  assert out.shape[1:] == (192, 3) and strip.shape[0] >= 12
+  np.testing.assert_array_equal(out[-64:], img)
+  assert strip.min() == 0 and strip.max() == 255  # black text on white
+  bar = visualize.error_colorbar(192)
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  cmap = matplotlib.colormaps[visualize.ERROR_CMAP]
+  np.testing.assert_array_equal(bar[0, 0], (np.asarray(cmap(0.0)[:3]) * 255 + 0.5).astype(np.uint8))
+  np.testing.assert_array_equal(bar[0, -1], (np.asarray(cmap(1.0)[:3]) * 255 + 0.5).astype(np.uint8))
+  assert visualize.depth_colorbar(640).shape[1] == 640
+  # A title too long for the panel is shrunk to fit, not cut.
+  narrow = visualize.text_strip(40, "a very long title for a narrow panel")
+  assert narrow.shape[:2] == (12, 40) and narrow.min() < 200 and narrow[:, -1].min() == 255
 
 
 def test_disparity_colours_and_panels():

@@ -2,6 +2,9 @@
 
 import json
 import os
+import signal
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -9,7 +12,9 @@ import pytest
 
 from configs import synthetic_demo
 from mono_vifi_jax import checkpoint as ckpt_lib
-from mono_vifi_jax import metric_writer, trainer
+from mono_vifi_jax import export_weights, metric_writer, pretrained_io, trainer
+
+WORKER = os.path.join(os.path.dirname(__file__), "resume_worker.py")
 
 
 def _tiny_config(tmp_data, total_steps):
@@ -36,39 +41,71 @@ def data_dir(tmp_path_factory):
   return tmp_path_factory.mktemp("synthetic")
 
 
-def test_train_logs_checkpoints_and_resumes_exactly(tmp_path, data_dir):
-  """Two steps straight, or one step, a restart and one more, give the same state;
-  the restart also crosses from the monocular warm-up to the Mono-ViFI objective."""
-  straight, _ = trainer.train_and_evaluate(_tiny_config(data_dir, 2), str(tmp_path / "a"))
+def _worker(workdir, data_dir, total_steps, kill_after=None):
+  args = [sys.executable, WORKER, str(workdir), str(data_dir), str(total_steps)]
+  if kill_after is not None:
+    args.append(str(kill_after))
+  return subprocess.run(args, capture_output=True, text=True, timeout=1500, check=False)
 
-  # The same run interrupted after one step and restarted in its workdir.
-  trainer.train_and_evaluate(_tiny_config(data_dir, 1), str(tmp_path / "b"))
-  assert ckpt_lib.Checkpointer(str(tmp_path / "b")).latest_step() == 1
-  resumed, last = trainer.train_and_evaluate(_tiny_config(data_dir, 2), str(tmp_path / "b"))
 
-  assert int(resumed.step) == 2
-  flat_a = jax.tree_util.tree_leaves(jax.device_get(straight.params))
-  flat_b = jax.tree_util.tree_leaves(jax.device_get(resumed.params))
-  for x, y in zip(flat_a, flat_b):
-    np.testing.assert_array_equal(x, y)
-  for x, y in zip(jax.tree_util.tree_leaves(jax.device_get(straight.batch_stats)),
-                  jax.tree_util.tree_leaves(jax.device_get(resumed.batch_stats))):
-    np.testing.assert_array_equal(x, y)
+def _states_equal(a, b):
+  with np.load(a) as x, np.load(b) as y:
+    assert sorted(x.files) == sorted(y.files)
+    differ = [k for k in x.files if not np.array_equal(x[k], y[k])]
+  assert not differ, f"{len(differ)} leaves differ, e.g. {differ[:3]}"
 
+
+def test_a_run_killed_between_checkpoints_resumes_bit_for_bit(tmp_path, data_dir):
+  """Four steps straight, or killed (SIGKILL) after step 3 and run again from
+  checkpoint 2, each in its own process: the same logged rows and the same final
+  state, bit for bit. The resume also crosses from the monocular warm-up
+  (steps 1-2) to the Mono-ViFI objective."""
+  straight = _worker(tmp_path / "a", data_dir, 4)
+  assert straight.returncode == 0, straight.stderr[-3000:]
+  killed = _worker(tmp_path / "b", data_dir, 4, kill_after=3)
+  assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+  assert ckpt_lib.Checkpointer(str(tmp_path / "b")).latest_step() == 2
+  assert [r["step"] for r in metric_writer.read_jsonl(str(tmp_path / "b" / "metrics.jsonl"))] \
+      == [1, 2, 3]
+  resumed = _worker(tmp_path / "b", data_dir, 4)
+  assert resumed.returncode == 0, resumed.stderr[-3000:]
+  assert "starting at step 2" in resumed.stdout + resumed.stderr
+
+  _states_equal(tmp_path / "a" / "final_state.npz", tmp_path / "b" / "final_state.npz")
   rows = metric_writer.read_jsonl(str(tmp_path / "b" / "metrics.jsonl"))
-  assert [r["step"] for r in rows] == [1, 2]
+  want = metric_writer.read_jsonl(str(tmp_path / "a" / "metrics.jsonl"))
+  assert [r["step"] for r in rows] == [1, 2, 3, 4]  # step 3 logged once, after the resume
+  timing = ("steps_per_sec",)
+  assert [{k: v for k, v in r.items() if k not in timing} for r in rows] == \
+      [{k: v for k, v in r.items() if k not in timing} for r in want]
+
   for name in ("loss", "loss_base", "loss_dc", "base/sf_0", "sadc/pt", "svdc/nt", "grad_norm",
                "learning_rate"):
     assert np.isfinite(rows[-1][name]), name
-  # Step 1 was the warm-up: the real target's terms only, at warmup_lr.
+  # Steps 1-2 were the warm-up: the real target's terms only, at warmup_lr.
   assert "base/sf_0" in rows[0] and "base/mf_0" not in rows[0] and "sadc/0" not in rows[0]
-  np.testing.assert_allclose([r["learning_rate"] for r in rows], [3e-4, 1e-4], rtol=1e-6)
-  # Step 2 began with the multi-frame model copied from the single-frame one (the
+  np.testing.assert_allclose([r["learning_rate"] for r in rows], [3e-4, 3e-4, 1e-4, 1e-4],
+                             rtol=1e-6)
+  # Step 3 began with the multi-frame model copied from the single-frame one (the
   # demo's warmup_init_multi_from_single), so single and multi-frame depth agreed.
-  assert max(rows[1][f"svdc/{x}"] for x in ("0", "nt", "pt")) < 1e-9
+  assert max(rows[2][f"svdc/{x}"] for x in ("0", "nt", "pt")) < 1e-9
   assert os.listdir(tmp_path / "b" / "tensorboard")
   with open(tmp_path / "b" / "config.json") as f:
     assert json.load(f)["height"] == 32
+
+  # The checkpoint as a weights directory (what evaluate.py and predict.py load).
+  out = export_weights.export(str(tmp_path / "b"), str(tmp_path / "weights"))
+  networks, meta = pretrained_io.load_pretrained(out)
+  assert (meta["step"], meta["height"], meta["width"], meta["backbone"]) == (4, 32, 64, "resnet18")
+  with np.load(tmp_path / "b" / "final_state.npz") as final:
+    for name in ("encoder", "depth_mf", "pose"):
+      flat = jax.tree_util.tree_flatten_with_path(networks[name]["params"])[0]
+      for path, leaf in flat:
+        np.testing.assert_array_equal(leaf, final[f".params['{name}']" + jax.tree_util.keystr(path)])
+  with pytest.raises(FileNotFoundError, match=r"no checkpoint of step 2 \(kept: 4\)"):
+    export_weights.export(str(tmp_path / "b"), str(tmp_path / "w1"), step=2)
+  with pytest.raises(FileNotFoundError, match="not a training workdir"):
+    export_weights.export(str(tmp_path), str(tmp_path / "w2"))
 
 
 def test_initial_pose_translation_is_applied_and_checked(data_dir):
@@ -89,6 +126,64 @@ def test_resume_refuses_a_different_config(tmp_path):
   ckpt_lib.save_config(str(tmp_path), {"height": 32, "total_steps": 5})  # may change
   with pytest.raises(ValueError, match="height: 32 -> 64"):
     ckpt_lib.save_config(str(tmp_path), {"height": 64, "total_steps": 5})
+  with open(tmp_path / "config.json") as f:
+    assert json.load(f) == {"height": 32, "total_steps": 5}  # the refused config wrote nothing
+
+
+def test_resume_overrides_are_recorded_and_paths_are_relative(tmp_path):
+  """lr and seed may change on resume (the NaN stop's advice), each change recorded;
+  paths inside the workdir are stored relative to it, so a moved workdir resumes."""
+  wd = tmp_path / "run"
+  config = {"lr": 1e-4, "seed": 1, "vfi_weights": str(wd / "vfi" / "vfi_weights"),
+            "init_weights": "/elsewhere/weights"}
+  ckpt_lib.save_config(str(wd), config)
+  with open(wd / "config.json") as f:
+    saved = json.load(f)
+  assert saved["vfi_weights"] == os.path.join("vfi", "vfi_weights")
+  assert saved["init_weights"] == "/elsewhere/weights"  # outside the workdir: kept absolute
+  ckpt_lib.save_config(str(wd), dict(config, lr=1e-5, seed=2), step=40)
+  history = metric_writer.read_jsonl(str(wd / ckpt_lib.HISTORY_FILE))
+  assert history == [{"step": 40, "changes": {"lr": [1e-4, 1e-5], "seed": [1, 2]}}]
+  moved = tmp_path / "moved"
+  os.rename(wd, moved)
+  assert ckpt_lib.config_changes(str(moved), dict(config, lr=1e-5, seed=2,
+                                                   vfi_weights=str(moved / "vfi" / "vfi_weights"))) == {}
+
+
+def test_metrics_of_re_run_steps_are_cut_on_resume(tmp_path):
+  """A resume from step 3 cuts the rows of steps 4-5 that ran before the interruption,
+  and tells TensorBoard to purge its events from step 4 on."""
+  writer = metric_writer.MetricWriter(str(tmp_path), 5, 0)
+  for step in range(1, 6):
+    writer.write(step, {"loss": float(step)})
+  writer.close()
+  writer = metric_writer.MetricWriter(str(tmp_path), 5, 3)
+  for step in (4, 5):
+    writer.write(step, {"loss": 10.0 + step})
+  writer.close()
+  rows = metric_writer.read_jsonl(str(tmp_path / "metrics.jsonl"))
+  assert [(r["step"], r["loss"]) for r in rows] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 14.0),
+                                                   (5, 15.0)]
+  starts = [step for path in sorted((tmp_path / "tensorboard").iterdir())
+            for step, kind in _event_kinds(path) if kind == "session_start"]
+  assert starts == [4]
+
+
+def _event_kinds(path):
+  """(step, kind) of every record of a TensorBoard event file (kind: session_start or other)."""
+  import struct  # pylint: disable=import-outside-toplevel
+  from tensorboardX.proto import event_pb2  # pylint: disable=import-outside-toplevel
+  out = []
+  with open(path, "rb") as f:
+    data = f.read()
+  i = 0
+  while i < len(data):
+    (length,) = struct.unpack("<Q", data[i:i + 8])
+    event = event_pb2.Event.FromString(data[i + 12:i + 12 + length])
+    i += 12 + length + 4
+    is_start = event.HasField("session_log") and event.session_log.status == event.session_log.START
+    out.append((event.step, "session_start" if is_start else "other"))
+  return out
 
 
 def test_non_finite_metric_is_named():

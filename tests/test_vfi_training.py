@@ -258,6 +258,16 @@ def test_train_vfi_resumes_exactly_and_writes_weights(tiny_root, tmp_path):
   rows = metric_writer.read_jsonl(tmp_path / "split" / "metrics.jsonl")
   assert [r["step"] for r in rows if "train/loss" in r] == [1, 2, 3, 4]
 
+  # Run again, the finished pre-training is left as it is: nothing re-evaluated or rewritten.
+  files = sorted(os.path.join(d, f) for d, _, fs in os.walk(tmp_path / "full") for f in fs)
+  stamps = {f: os.stat(f).st_mtime_ns for f in files}
+  again = vt.train_vfi(c, str(tmp_path / "full"))
+  assert again["state"] is None and again["eval"] == ev and again["weights_dir"] == full["weights_dir"]
+  assert {f: os.stat(f).st_mtime_ns for f in files} == stamps
+  longer = tiny_config(tiny_root)
+  longer.total_steps = 6  # a longer run is not finished
+  assert vt.finished_run(str(tmp_path / "full"), longer) is None
+
 
 @pytest.mark.parametrize("variant, size, hw, crop, dataset", [
     ("L_KITTI", "large", (192, 640), (160, 576), "kitti"),

@@ -11,7 +11,7 @@ an ArrayRecord store with **one example per frame**, in generation order
 * ``image``: uint8 ``[h, w, 3]`` RGB at the stored (native) resolution, PNG
   encoded (a source PNG that is already 8-bit RGB is copied byte for byte);
 * ``K``: float32 ``[3, 3]`` intrinsics **normalised** by the stored image size
-  (row 0 divided by w, row 1 by h), as the official loaders' ``K`` (notes §10);
+  (row 0 divided by w, row 1 by h), as the official loaders' ``K`` (docs/conventions.md §1);
   pixel intrinsics at H×W are ``diag(W, H, 1)·K``;
 * ``depth``: float32 ``[hd, wd]`` ground-truth depth in metres (0 = no
   measurement), or ``[0, 0]`` when the frame has none;
@@ -45,7 +45,7 @@ Keys, with B the per-host batch size and H×W the network input size:
   GT plus ``depth_hw`` int32 ``[B, 2]`` (``depth_size="native"``). Only when the
   split has ground truth.
 
-With ``use_affine`` (default), also (notes §9, via ``mono_vifi_jax.affine``):
+With ``use_affine`` (default), also (docs/conventions.md §12, via ``mono_vifi_jax.affine``):
 
 * ``frames_affine``: float32 ``[B, 3, H, W, 3]``, the zoom-rotate-crop view of
   each native frame (LANCZOS ×ratio, PIL rotate +angle bilinear, crop W×H),
@@ -75,7 +75,7 @@ batches laid end to end are the one-host batch. Each sample draws everything
 from ``default_rng([seed, e, triplet index])`` in the reference's order:
 colour coin (p = 0.5), flip coin (p = 0.5), the four affine uniforms (ratio,
 w0, h0, angle), then one ColorJitter draw per augmented image (frames −1, 0, +1,
-then the affine centre frame; notes G2), or a single draw shared by all four
+then the affine centre frame; docs/conventions.md §4), or a single draw shared by all four
 with ``shared_color_jitter``. A pipeline started at ``start_step = k`` therefore
 yields exactly the batches a running one yields from step k on. Samples are
 decoded and augmented by a thread pool (PIL, OpenCV and zlib release the GIL),
@@ -85,6 +85,7 @@ decoded and augmented by a thread pool (PIL, OpenCV and zlib release the GIL),
 import abc
 import collections
 import concurrent.futures
+import contextlib
 import dataclasses
 import inspect
 import io
@@ -350,12 +351,24 @@ def build_store(builder_cls, raw_root: PathLike, data_dir: PathLike, **kwargs) -
     raise DataError(out, f"data_dir lies inside the raw dataset folder {raw}",
                     "Choose a data_dir outside it; the readers never write into your data")
   builder = builder_cls(data_dir=os.fspath(out), file_format="array_record", **kwargs)
-  builder.download_and_prepare(
-      download_dir=os.fspath(out / "downloads"),
-      # Local data only: never look for a prepared copy on GCS.
-      download_config=tfds.download.DownloadConfig(manual_dir=os.fspath(raw),
-                                                   try_download_gcs=False))
+  prepare_locally(builder, download_dir=os.fspath(out / "downloads"),
+                  # Local data only: never look for a prepared copy on GCS.
+                  download_config=tfds.download.DownloadConfig(manual_dir=os.fspath(raw),
+                                                               try_download_gcs=False))
   return os.fspath(builder.data_dir)
+
+
+def prepare_locally(builder, **kwargs) -> None:
+  """``builder.download_and_prepare(**kwargs)`` with our own one-line messages instead
+  of TFDS's "Downloading and preparing dataset Unknown size ..." (nothing is
+  downloaded here); TFDS's progress bars stay. A no-op for a prepared store."""
+  if os.path.exists(os.path.join(builder.data_dir, "dataset_info.json")):
+    return
+  print(f"building the frame store {builder.name} in {builder.data_dir} (once; later runs "
+        "reuse it)", flush=True)
+  with contextlib.redirect_stdout(io.StringIO()):
+    builder.download_and_prepare(**kwargs)
+  print(f"built {builder.data_dir}", flush=True)
 
 
 # ----------------------------------------------------------------------------

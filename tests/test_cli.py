@@ -1,0 +1,106 @@
+"""The entry points' shared behaviour: config overrides checked first, one-line
+errors, --print_config, and a workdir that is checked before anything is written."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from configs import common, synthetic_demo
+from mono_vifi_jax import checkpoint as ckpt_lib
+from mono_vifi_jax import cli, run
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_a_misspelled_field_names_the_closest_real_ones():
+  config = synthetic_demo.get_config()
+  with pytest.raises(cli.UsageError, match=r"no field 'learning_rate'; the closest are --config\.lr"):
+    cli.check_overrides(config, ["--config.learning_rate=1e-3"])
+  with pytest.raises(cli.UsageError, match=r"closest are --config\.dataset\.store_dir"):
+    cli.check_overrides(config, ["--config.dataset.stor_dir", "x"])
+  cli.check_overrides(config, ["--config.lr=1e-3", "--config.dataset.store_dir=x", "--workdir=w"])
+
+
+def test_every_base_field_has_a_meaning():
+  config = common.base_config()
+  assert set(cli.config_fields(config)) == set(common.FIELD_HELP)
+  text = cli.describe_config(config, common.FIELD_HELP)
+  assert "lr = 0.0001" in text and "AdamW learning rate" in text
+  assert "dataset.store_dir = ''" in text
+
+
+def test_input_errors_are_one_line(capsys):
+  def bad():
+    raise ValueError("height=90 is not a multiple of 32")
+  with pytest.raises(SystemExit) as e:
+    cli.main_with_clean_errors(bad)
+  assert e.value.code == 1
+  assert capsys.readouterr().err == "error: height=90 is not a multiple of 32\n"
+
+
+def test_train_script_usage_errors_are_one_line(tmp_path):
+  for args, want in ((["--config.learning_rate=1e-3"], "--config.lr"),
+                     (["--config", "configs/missing.py"], "no config file 'configs/missing.py'")):
+    out = subprocess.run([sys.executable, "experiments/train.py", *args,
+                          f"--workdir={tmp_path / 'w'}"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300, check=False)
+    assert out.returncode == 1, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and want in lines[0], out.stderr
+    assert not (tmp_path / "w").exists()
+  out = subprocess.run([sys.executable, "experiments/train.py", "--print_config",
+                        "--config.lr=3e-4"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                       check=True)
+  assert "lr = 0.0003" in out.stdout and "# AdamW learning rate" in out.stdout
+
+
+def _demo(tmp_path):
+  c = synthetic_demo.get_config()
+  c.dataset.data_dir = str(tmp_path / "data")
+  return c
+
+
+def test_a_changed_config_is_refused_before_the_teacher_is_touched(tmp_path):
+  """The demo pre-trains its teacher first; a refused resume must not reach it."""
+  wd = tmp_path / "run"
+  config, vfi_config = run.teacher_config(_demo(tmp_path), str(wd))
+  assert config.vfi_weights == str(wd / "vfi" / "vfi_weights") and vfi_config is not None
+  ckpt_lib.save_config(str(wd), config.to_dict())
+  ckpt_lib.save_config(str(wd / "vfi"), vfi_config.to_dict(), root=str(wd))
+  run.check_workdir(_demo(tmp_path), str(wd))  # the same config passes
+  changed = _demo(tmp_path)
+  changed.use_affine = False
+  with pytest.raises(ValueError, match="use_affine: True -> False"):
+    run.main(changed, str(wd))
+  assert sorted(os.listdir(wd)) == ["config.json", "vfi"]
+  assert os.listdir(wd / "vfi") == ["config.json"]
+
+
+def test_a_finished_run_is_left_as_it_is(tmp_path, capsys):
+  wd = tmp_path / "run"
+  config, _ = run.teacher_config(_demo(tmp_path), str(wd))
+  ckpt_lib.save_config(str(wd), config.to_dict())
+  os.makedirs(wd / "weights")
+  summary = {"single-frame (trained)": {"metrics": {k: 0.5 for k in run.metrics_lib.METRIC_NAMES}}}
+  with open(wd / "results.json", "w") as f:
+    json.dump(summary, f)
+  before = {p: os.stat(wd / p).st_mtime_ns for p in os.listdir(wd)}
+  assert run.main(_demo(tmp_path), str(wd)) == summary
+  out = capsys.readouterr().out
+  assert "this run is complete" in out and "--reevaluate" in out and "0.500" in out
+  assert {p: os.stat(wd / p).st_mtime_ns for p in os.listdir(wd)} == before
+  longer = _demo(tmp_path)
+  longer.total_steps = 600  # a longer run is not finished
+  assert run.finished_run(run.teacher_config(longer, str(wd))[0], str(wd)) is None
+
+
+def test_a_bad_size_is_one_line_before_anything_runs(tmp_path):
+  out = subprocess.run([sys.executable, "experiments/train.py", "--config.height=90",
+                        f"--workdir={tmp_path / 'w'}"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600, check=False)
+  assert out.returncode == 1
+  assert out.stderr.strip().splitlines()[-1].startswith("error: height=90"), out.stderr
+  assert "Traceback" not in out.stderr and not (tmp_path / "w").exists()
