@@ -163,7 +163,7 @@ def build_trainer(train, nets, height: int, width: int, batch_size: int, seed: i
   tr = train.Trainer.__new__(train.Trainer)
   tr.opt, tr.device, tr.models = opt, torch.device("cpu"), models
   tr.num_pose_frames, tr.use_pose_net = 2, True
-  # The same parameter list as __init__ (the shared encoder appears twice: notes G1).
+  # The same parameter list as __init__ (the shared encoder appears twice: docs/conventions.md §2).
   tr.parameters_to_train = [p for k in models for p in models[k].parameters()]
   tr.model_vfi_train = nets["IFRNet"].IFRNet(scale="large").eval()
   tr.model_optimizer = torch.optim.AdamW(tr.parameters_to_train, lr=opt.learning_rate,

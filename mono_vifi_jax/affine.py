@@ -1,7 +1,7 @@
 """Mono-ViFI's affine (zoom-crop-rotate) augmentation: parameters, geometry, warps, masks, SADC.
 
 The augmented view of a frame is "resize ×ratio, rotate by +angle, crop H×W at
-(w0, h0)". Everything here follows the official code's conventions (notes §9):
+(w0, h0)". Everything here follows the official code's conventions (docs/conventions.md §12):
 
 * Images are NHWC ``[B, H, W, C]``; depth and masks are ``[B, H, W, 1]``.
 * Pixel ``(row i, column j)`` has its centre at ``(x, y) = (j, i)``; ``(x, y)``
@@ -181,7 +181,7 @@ def rectify_pose(T: Array, Rc: Array) -> Array:
   """Conjugates relative poses into the augmented camera (device).
 
   ``T'[:3, :3] = Rc·R·Rc⁻¹`` and ``T'[:3, 3] = Rc·t`` for T = [[R, t], [0, 1]].
-  **Row 3 of T' is all zeros**, as in the reference (notes G20): harmless for a
+  **Row 3 of T' is all zeros**, as in the reference (docs/conventions.md §7): harmless for a
   projection P = K·T' whose K has a zero fourth column, but T' must not be
   inverted or composed as a homogeneous transform.
 
@@ -436,7 +436,7 @@ def valid_mask_cons(mask_rec: np.ndarray, angle_deg: np.ndarray, box: np.ndarray
   mask_rec resized bilinearly (align_corners=False) to (h, w), pasted into
   zeros at (y0, x0), rotated by −angle with torchvision's tensor rotate
   (bilinear, zero fill), then every value > 0 set to 1 (so pixels that the
-  rotation blends with zeros still count; notes G17).
+  rotation blends with zeros still count; docs/conventions.md §7).
 
   Args:
     mask_rec: ``[B, H, W, 1]`` from ``valid_mask_rec``.
@@ -528,7 +528,7 @@ def sadc_loss(depth_a: Array, depth_sf: Array, depth_mf: Array, mask_cons: Array
   """Scale-augmented depth consistency (device): ``compute_depth_consistency_loss_affine``.
 
   ``mean_b [SI(restored_b, depth_mf_b, mask_b) + SI(restored_b, depth_sf_b, mask_b)]``
-  with ``restored = restore_depth(depth_a, ...)``. No stop-gradient (notes G16).
+  with ``restored = restore_depth(depth_a, ...)``. No stop-gradient (docs/conventions.md §7).
 
   Args:
     depth_a: ``[B, H, W, 1]`` single-frame depth of the augmented view.

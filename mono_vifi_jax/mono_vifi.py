@@ -1,6 +1,6 @@
 """The Mono-ViFI objective: every network call and loss term of one training step.
 
-``compute_losses`` is the official ``process_batch`` (REFERENCE_NOTES §8) as one
+``compute_losses`` is the official ``process_batch`` (docs/conventions.md §3) as one
 pure function of the parameters, so ``jax.grad`` of it and everything around
 it compile into one XLA program. ``monocular_losses`` is the plain monocular
 (monodepth2) objective on the real target alone, used to warm up networks
@@ -152,7 +152,7 @@ def _stacked_calls(module, variables, xs, *, train: bool, rngs=None):
 
   ``jax.vmap`` over the call axis keeps one copy of the network in the XLA
   program (instead of K) while every call still normalises with its *own*
-  batch statistics, exactly as K successive PyTorch calls (REFERENCE_NOTES G10).
+  batch statistics, exactly as K successive PyTorch calls (docs/conventions.md §6).
   The running statistics are then updated once per call, in order:
   ``r_k = (1 − m)·r_{k−1} + m·s_k``. Each call is given zero running statistics,
   so the update it returns is exactly the ``m·s_k`` term of that recursion.

@@ -5,7 +5,7 @@ official gradient clipping and AdamW update, all in one XLA program.
 
 The official optimiser sees every depth-encoder parameter twice, because the
 shared encoder is registered both as ``encoder`` and as ``encoder_mf``
-(REFERENCE_NOTES G1). With ``encoder_double_update=True`` (the default) this is
+(docs/conventions.md §2). With ``encoder_double_update=True`` (the default) this is
 reproduced exactly: the encoder's squared gradient norm counts twice in the clip
 norm, its gradient is multiplied by the clip coefficient twice, and AdamW
 updates it twice per step with the same gradient (weight decay twice, moments
@@ -161,7 +161,7 @@ def apply_gradients(state: TrainState, grads: Mapping[str, Any], *,
   """The official optimiser step on the gradients: ``clip_grad_norm_`` then ``AdamW.step``.
 
   The official parameter list holds the shared encoder ``encoder_copies``
-  times (REFERENCE_NOTES G1), so the clip norm counts its gradient that many
+  times (docs/conventions.md §2), so the clip norm counts its gradient that many
   times, the in-place clip scales it that many times, and AdamW updates it
   that many times (its moments and step count advancing each time).
 

@@ -1,10 +1,10 @@
-"""The IFRNet pre-training losses of Mono-ViFI (notes §5.4), NHWC, float32.
+"""The IFRNet pre-training losses of Mono-ViFI (docs/conventions.md §5), NHWC, float32.
 
 ``vfi_loss`` = Charbonnier + census (ternary) loss on the reconstructed frame,
 plus 0.01 × the geometry (feature census) loss at the three decoder levels.
 Everything is computed on the **mean-shifted, unclamped** merge of IFRNet
 (``outputs["merge"]``) against the ground-truth intermediate frame shifted by
-the same per-sample mean (notes §5.3, G4).
+the same per-sample mean (docs/conventions.md §5).
 
 The census transforms take local differences ``patch − centre`` over a k×k
 window with **zero padding** (the one-hot correlation of the reference), so

@@ -220,7 +220,7 @@ def test_rectification_direction_matches_pil_rotation():
       (w0, h0, w0 + W, h0 + H)))
   ys, xs = np.mgrid[:H, :W]
   found = np.array([(xs * out).sum(), (ys * out).sum()]) / out.sum()
-  # Rc ignores PIL's half-pixel offsets and the int() of wr, hr (notes §9): ~0.5 px.
+  # Rc ignores PIL's half-pixel offsets and the int() of wr, hr (docs/conventions.md §12): ~0.5 px.
   err = np.linalg.norm(rc_pixel(angle, (u, v)) - found)
   assert err < 0.8, err
   assert np.linalg.norm(rc_pixel(-angle, (u, v)) - found) > 3.0

@@ -8,7 +8,7 @@ from configs import depth, vfi
 from mono_vifi_jax import mono_vifi
 from mono_vifi_jax.models import backbones
 
-# REFERENCE_NOTES §12: (batch, epochs, decay epoch, lr, size, dataset).
+# docs/conventions.md §10: (batch, epochs, decay epoch, lr, size, dataset).
 OFFICIAL = {
     "ResNet18_KITTI_MR": (10, 20, 15, 1e-4, (192, 640), "kitti"),
     "ResNet18_KITTI_HR": (6, 5, 5, 1e-5, (320, 1024), "kitti"),

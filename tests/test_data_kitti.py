@@ -55,7 +55,7 @@ def test_build_and_read(tmp_path, raw):
       np.testing.assert_array_equal(ex["image"], np.asarray(Image.open(png).convert("RGB")))
       np.testing.assert_array_equal(ex["K"], kitti.KITTI_K_NORM)
       assert ex["depth"].shape == (0, 0)
-  # The official 640x192 pixel intrinsics (notes §10).
+  # The official 640x192 pixel intrinsics (docs/conventions.md §8).
   np.testing.assert_allclose(pipeline.pixel_intrinsics(kitti.KITTI_K_NORM, 192, 640),
                              [[371.2, 0, 320], [0, 368.64, 96], [0, 0, 1]], rtol=1e-7)
   # Building again reuses the store.
@@ -79,7 +79,7 @@ def test_test_split_with_gt_and_missing_neighbours(tmp_path, raw):
                             gt_depths={"test": tmp_path / "gt_depths.npz"})
   sp = pipeline.open_split(store, "test")
   assert sp.depth_shape == [NH, NW]
-  # Frame 0 has no −1 and frame 5 no +1: both neighbours become the centre (G23).
+  # Frame 0 has no −1 and frame 5 no +1: both neighbours become the centre (docs/conventions.md §8).
   assert len(set(sp.triplets[0].tolist())) == 1 and len(set(sp.triplets[2].tolist())) == 1
   assert len(set(sp.triplets[1].tolist())) == 3
   for t in range(3):

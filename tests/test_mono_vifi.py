@@ -1,7 +1,7 @@
 """``compute_losses`` against the official step assembled by hand, call by call.
 
 The reference (``hand_losses`` below) follows ``train.py:process_batch``
-(REFERENCE_NOTES §8) literally: three separate VFI calls (the third on the
+(docs/conventions.md §3) literally: three separate VFI calls (the third on the
 flow-only path), six separate pose-network calls and eight separate encoder
 calls, each its own BatchNorm batch with the running statistics threaded from
 one call to the next in the official order, the decoders in the order D(0),

@@ -132,7 +132,7 @@ def test_sample_matches_documented_recipe(split, shared):
       np.testing.assert_array_equal(s[k], v[0], err_msg=k)
     np.testing.assert_array_equal(s["crop_offset"], [params["w0"][0], params["h0"][0]])
     if do_color and not shared:
-      # Independent draws per image (G2): the three frames get different jitter.
+      # Independent draws per image (docs/conventions.md §4): the three frames get different jitter.
       d0 = s["frames_aug"][0] - s["frames"][0]
       d1 = s["frames_aug"][1] - s["frames"][1]
       assert not np.allclose(d0, d1)

@@ -4,7 +4,7 @@
   ``train_step`` update code (clip, encoder double update, schedule) for several
   steps; ``torch.optim.AdamW`` + ``clip_grad_norm_`` + ``MultiStepLR`` fed the
   same gradients, with the encoder parameters listed twice exactly as the
-  official ``parameters_to_train`` lists them (REFERENCE_NOTES G1), must agree.
+  official ``parameters_to_train`` lists them (docs/conventions.md §2), must agree.
   PyTorch runs its single-tensor AdamW (``foreach=False``): the CPU default, and
   what torch 1.11 (the version the official README installs) always ran.
 * ``step_decay_schedule`` against ``MultiStepLR`` stepped once per epoch.

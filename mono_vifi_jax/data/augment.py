@@ -1,6 +1,6 @@
 """Host-side image operations of the training input pipeline (PIL and numpy).
 
-These replay the official data loader's PIL operations (notes §9, §10, G2, G18),
+These replay the official data loader's PIL operations (docs/conventions.md §4, §8),
 so the images match it bit for bit given the same random parameters:
 
 * Resizes are PIL ``LANCZOS`` (the old ``Image.ANTIALIAS``) on uint8 RGB images.
@@ -126,7 +126,7 @@ def flip_lr(img: np.ndarray) -> np.ndarray:
 
 def affine_view(native: Image.Image, wr: int, hr: int, angle_deg: float, w0: int, h0: int,
                 width: int, height: int) -> Image.Image:
-  """The zoom-rotate-crop view of a native frame (notes §9).
+  """The zoom-rotate-crop view of a native frame (docs/conventions.md §12).
 
   Args:
     native: the (possibly flipped) native-resolution RGB PIL frame.

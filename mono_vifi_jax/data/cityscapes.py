@@ -8,7 +8,7 @@ Raw layout (read only)::
 Split files hold ``<city> <city>_<seq>_<frame>`` lines. A sample is the frames
 ``t − 2, t, t + 2`` (Cityscapes runs at 17 Hz; the gap of 2 matches KITTI's rate).
 
-Training (notes §10, ``prepare_cityscapes.py`` + the train loader): every frame
+Training (docs/conventions.md §8, ``prepare_cityscapes.py`` + the train loader): every frame
 is resized with LANCZOS to 1024×512 and its top 75 % (1024×384) kept, which
 removes the ego car. The intrinsics come from the first ``camera.json`` of the
 sequence, scaled by 1024/w and 512/h of the raw frame (no crop adjustment),
@@ -22,7 +22,7 @@ raw width and the crop height (2048 and 768). The ground truth is ManyDepth's
 ``<gt_dir>/<i:03d>_depth.npy`` for the i-th test line, stored as given
 (1024×2048; the evaluation cuts its top 768 rows). A missing neighbour makes
 both neighbours copies of the centre frame (the official fallback is a bug that
-never fires for the annotated 19th frames, notes §10).
+never fires for the annotated 19th frames, docs/conventions.md §8).
 """
 
 import json

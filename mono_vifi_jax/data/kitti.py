@@ -11,11 +11,11 @@ Split files hold one ``<date>/<drive>_sync <frame> <side>`` line per sample, sid
 ``l``/``2`` (image_02) or ``r``/``3`` (image_03). A sample is the frames
 ``frame − 1, frame, frame + 1`` of that camera. Every frame is stored once per
 split, with the official fixed normalised intrinsics ``KITTI_K_NORM`` (the
-loaders ignore the calibration files; notes §10): at 640×192 the pixel K has
+loaders ignore the calibration files; docs/conventions.md §8): at 640×192 the pixel K has
 fx = 371.2, fy = 368.64, cx = 320, cy = 96.
 
 If a neighbour file is missing, the official loader replaces **both**
-neighbours with the centre frame (notes G23); ``missing_neighbour="copy_center"``
+neighbours with the centre frame (docs/conventions.md §8); ``missing_neighbour="copy_center"``
 (default) does the same, ``"error"`` raises instead. A missing centre frame is
 always an error.
 
@@ -327,7 +327,7 @@ class KittiRaw(pipeline.FrameStoreBuilder):
         raise DataError(missing[0], f"missing neighbour of {split_file}:{n}",
                         "Restore it, remove the line, or pass missing_neighbour='copy_center'")
       if missing:
-        triplets.append((c, c, c))  # Both neighbours become the centre (notes G23).
+        triplets.append((c, c, c))  # Both neighbours become the centre (docs/conventions.md §8).
       else:
         triplets.append((frame_id(line.folder, line.frame - 1, line.camera), c,
                          frame_id(line.folder, line.frame + 1, line.camera)))

@@ -1,4 +1,4 @@
-"""Make3D test set (134 images) for zero-shot evaluation (notes §10, §11).
+"""Make3D test set (134 images) for zero-shot evaluation (docs/conventions.md §9).
 
 Raw layout (read only)::
 

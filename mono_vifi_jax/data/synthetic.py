@@ -17,7 +17,7 @@ Conventions:
   in-between frame), velocities are metres per frame, angles radians.
 * Pixel centres sit at integer coordinates: pixel (row i, column j) sees the
   ray through ``(u, v) = (j, i)``, as in ``mono_vifi_jax.warp``.
-* Intrinsics imitate KITTI's normalised convention (REFERENCE_NOTES §10) but
+* Intrinsics imitate KITTI's normalised convention (docs/conventions.md §8) but
   with square pixels: ``fx = fy = FOCAL_NORM * W`` (KITTI's horizontal field of
   view, about 82 degrees), ``cx = W / 2``, ``cy = H / 2``. The normalised 4x4
   ``K_norm`` is ``[[0.58, 0, 0.5, 0], [0, 0.58 W / H, 0.5, 0], [0, 0, 1, 0],

@@ -5,7 +5,7 @@ protocols (``evaluation.protocols``) decide which pixels count, then call
 ``compute_depth_errors``. Depths are metres (or any common unit); ``gt`` and
 ``pred`` must be strictly positive.
 
-Conventions that differ from NumPy defaults (REFERENCE_NOTES §11, G8):
+Conventions that differ from NumPy defaults (docs/conventions.md §9):
 
 * ``lower_median`` is ``torch.median``: the *lower* of the two middle elements
   for an even count (``[1, 2, 3, 4] -> 2``), never their mean.

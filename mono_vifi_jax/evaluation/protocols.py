@@ -7,7 +7,7 @@ trailing or leading singleton axis is accepted), after any flip
 post-processing; ``gt`` is the ground-truth depth ``[H, W]`` in metres at its
 native size, 0 (or anything outside the protocol's range) where unknown.
 
-What each protocol does (REFERENCE_NOTES §11, G23), in order:
+What each protocol does (docs/conventions.md §9), in order:
 
 ===============  ==========================================================================
 protocol         steps
