@@ -52,9 +52,11 @@ def main(argv):
   import jax  # pylint: disable=import-outside-toplevel
   if _COORDINATOR.value:
     jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+  from configs import vfi as vfi_configs  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax import run  # pylint: disable=import-outside-toplevel
-  cli.main_with_clean_errors(
-      lambda: run.main(_CONFIG.value, _WORKDIR.value, reevaluate=_REEVALUATE.value))
+  cli.main_with_clean_errors(lambda: run.main(
+      _CONFIG.value, _WORKDIR.value, reevaluate=_REEVALUATE.value,
+      vfi_base=vfi_configs.get_config("synthetic")))
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 
 from mono_vifi_jax import affine, geometry, losses, xla_options
 from mono_vifi_jax.models import backbones
+from mono_vifi_jax.models import ifrnet
 from mono_vifi_jax.models.ifrnet import IFRNet
 from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
 
@@ -46,7 +47,7 @@ Batch = Mapping[str, Array]
 # The trained networks, by their official checkpoint names.
 TRAINED = ("encoder", "depth", "depth_mf", "fusion_module", "pose_encoder", "pose")
 WITH_BATCH_STATS = ("encoder", "pose_encoder")
-EMBT = 0.5  # time of the interpolated frame between its two neighbours
+EMBT = ifrnet.EMBT  # time of the interpolated frame between its two neighbours
 # The batch entries the objectives read (the table of the module docstring).
 BATCH_KEYS = ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "inv_K", "Rc",
               "ratio", "angle", "box", "valid_mask_rec", "valid_mask_cons")

@@ -35,15 +35,19 @@ VFI_DIR = "vfi"
 RESULTS_FILE = "results.json"
 
 
-def teacher_config(config: ml_collections.ConfigDict, workdir: str):
+def teacher_config(config: ml_collections.ConfigDict, workdir: str,
+                   vfi_base: Optional[ml_collections.ConfigDict] = None):
   """``(config, vfi_config)``: with ``config.pretrain_vfi`` and no ``vfi_weights``, the
-  config pointing at the teacher that ``<workdir>/vfi`` will hold and the teacher's
-  pre-training config; otherwise ``(config, None)``. Nothing is written."""
+  config pointing at the teacher that ``<workdir>/vfi`` will hold, and the teacher's
+  pre-training config (``vfi_base``, e.g. ``configs/vfi.py:synthetic``, fitted to
+  the depth run's data and size); otherwise ``(config, None)``. Nothing is written."""
   if config.vfi_weights or not config.pretrain_vfi:
     return config, None
-  from configs import vfi as vfi_configs  # pylint: disable=import-outside-toplevel
+  if vfi_base is None:
+    raise ValueError("config.pretrain_vfi needs the teacher's pre-training config: pass "
+                     "vfi_base (experiments/train.py passes configs/vfi.py:synthetic)")
   from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
-  vfi_config = vfi_configs.get_config("synthetic")
+  vfi_config = ml_collections.ConfigDict(vfi_base.to_dict())
   with vfi_config.unlocked():
     vfi_config.vfi_size = config.vfi_size
     # Train the teacher at the depth network's input size, with crops that keep
@@ -65,10 +69,11 @@ def teacher_config(config: ml_collections.ConfigDict, workdir: str):
   return config, vfi_config
 
 
-def ensure_teacher(config: ml_collections.ConfigDict, workdir: str) -> ml_collections.ConfigDict:
+def ensure_teacher(config: ml_collections.ConfigDict, workdir: str,
+                   vfi_base: Optional[ml_collections.ConfigDict] = None) -> ml_collections.ConfigDict:
   """Returns the config with ``vfi_weights`` set, pre-training IFRNet first if asked
   (a no-op when ``<workdir>/vfi`` already holds the finished teacher)."""
-  config, vfi_config = teacher_config(config, workdir)
+  config, vfi_config = teacher_config(config, workdir, vfi_base)
   if vfi_config is not None:
     from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
     weights = vfi_training.train_vfi(vfi_config, os.path.join(workdir, VFI_DIR),
@@ -77,12 +82,13 @@ def ensure_teacher(config: ml_collections.ConfigDict, workdir: str) -> ml_collec
   return config
 
 
-def check_workdir(config: ml_collections.ConfigDict, workdir: str) -> None:
+def check_workdir(config: ml_collections.ConfigDict, workdir: str,
+                  vfi_base: Optional[ml_collections.ConfigDict] = None) -> None:
   """Refuses (``ValueError``) a network size that is not a multiple of 32, and a
   config that the workdir's run, or its teacher's, would refuse on resume, before
   anything is written."""
   data_pipeline.check_size(config.height, config.width)
-  config, vfi_config = teacher_config(config, workdir)
+  config, vfi_config = teacher_config(config, workdir, vfi_base)
   ckpt_lib.config_changes(workdir, config.to_dict())
   if vfi_config is not None:
     ckpt_lib.config_changes(os.path.join(workdir, VFI_DIR), vfi_config.to_dict(), root=workdir)
@@ -196,7 +202,7 @@ def write_pictures(workdir: str, evaluator: TestSetEvaluator, disps: Mapping[str
       # As the protocols do: resize the scaled disparity to the GT size, then invert.
       scaled = protocols.disp_to_depth(disps[key][i])[0]
       depth = 1.0 / protocols.resize_bilinear(scaled, gt.shape, align_corners=True)
-      mask = (gt > 1e-3) & (gt < 80)
+      mask = (gt > protocols.KITTI_MIN_DEPTH) & (gt < protocols.KITTI_MAX_DEPTH)
       depth = depth * metrics_lib.median_ratio(gt[mask], depth[mask])
       column.append(visualize.titled(visualize.colorize_depth(depth),
                                      f"{model} depth (median-scaled)"))
@@ -226,21 +232,23 @@ def format_table(summary: Mapping[str, Mapping[str, Any]]) -> str:
   return "\n".join(lines)
 
 
-def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = False) -> Dict[str, Any]:
+def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = False,
+         vfi_base: Optional[ml_collections.ConfigDict] = None) -> Dict[str, Any]:
   """Runs (or resumes) the whole job in ``workdir``; returns the final table as JSON.
 
   A run that has already finished is left as it is (its saved table is
-  printed and returned) unless ``reevaluate``.
+  printed and returned) unless ``reevaluate``. ``vfi_base``: the teacher's
+  pre-training config, needed with ``config.pretrain_vfi`` (``teacher_config``).
   """
   workdir = os.path.abspath(workdir)
-  check_workdir(config, workdir)
+  check_workdir(config, workdir, vfi_base)
   done = None if reevaluate else finished_run(config, workdir)
   if done is not None:
     print(f"{workdir}: this run is complete (results.json, weights/); nothing was changed. "
           "Pass --reevaluate to evaluate it again.\n" + format_table(done), flush=True)
     print(f"trained weights: {os.path.join(workdir, WEIGHTS_DIR)}", flush=True)
     return done
-  config = ensure_teacher(config, workdir)
+  config = ensure_teacher(config, workdir, vfi_base)
   evaluator = None
   if config.dataset.name in ("synthetic", "folder"):
     evaluator = TestSetEvaluator(config, workdir)

@@ -50,7 +50,7 @@ from mono_vifi_jax.models import ifrnet
 Array = jax.Array
 Batch = Dict[str, np.ndarray]
 
-EMBT = 0.5  # the interpolated frame is the temporal middle
+EMBT = ifrnet.EMBT  # the interpolated frame is the temporal middle
 CLIP_EPS = 1e-6  # torch clip_grad_norm_: coef = max_norm / (norm + 1e-6)
 WEIGHTS_DIR = "vfi_weights"
 EVAL_FILE = "eval_vfi.json"

@@ -8,11 +8,12 @@ import sys
 
 import pytest
 
-from configs import common, synthetic_demo
+from configs import common, synthetic_demo, vfi
 from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import cli, run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+VFI_BASE = vfi.get_config("synthetic")  # the demo's teacher recipe, as train.py passes it
 
 
 def test_a_misspelled_field_names_the_closest_real_ones():
@@ -65,36 +66,39 @@ def _demo(tmp_path):
 
 def test_a_changed_config_is_refused_before_the_teacher_is_touched(tmp_path):
   """The demo pre-trains its teacher first; a refused resume must not reach it."""
+  with pytest.raises(ValueError, match="pretrain_vfi needs the teacher's pre-training config"):
+    run.teacher_config(_demo(tmp_path), str(tmp_path / "run"))
   wd = tmp_path / "run"
-  config, vfi_config = run.teacher_config(_demo(tmp_path), str(wd))
+  config, vfi_config = run.teacher_config(_demo(tmp_path), str(wd), VFI_BASE)
   assert config.vfi_weights == str(wd / "vfi" / "vfi_weights") and vfi_config is not None
   ckpt_lib.save_config(str(wd), config.to_dict())
   ckpt_lib.save_config(str(wd / "vfi"), vfi_config.to_dict(), root=str(wd))
-  run.check_workdir(_demo(tmp_path), str(wd))  # the same config passes
+  run.check_workdir(_demo(tmp_path), str(wd), VFI_BASE)  # the same config passes
   changed = _demo(tmp_path)
   changed.use_affine = False
   with pytest.raises(ValueError, match="use_affine: True -> False"):
-    run.main(changed, str(wd))
+    run.main(changed, str(wd), vfi_base=VFI_BASE)
   assert sorted(os.listdir(wd)) == ["config.json", "vfi"]
   assert os.listdir(wd / "vfi") == ["config.json"]
 
 
 def test_a_finished_run_is_left_as_it_is(tmp_path, capsys):
   wd = tmp_path / "run"
-  config, _ = run.teacher_config(_demo(tmp_path), str(wd))
+  config, _ = run.teacher_config(_demo(tmp_path), str(wd), VFI_BASE)
   ckpt_lib.save_config(str(wd), config.to_dict())
   os.makedirs(wd / "weights")
   summary = {"single-frame (trained)": {"metrics": {k: 0.5 for k in run.metrics_lib.METRIC_NAMES}}}
   with open(wd / "results.json", "w") as f:
     json.dump(summary, f)
   before = {p: os.stat(wd / p).st_mtime_ns for p in os.listdir(wd)}
-  assert run.main(_demo(tmp_path), str(wd)) == summary
+  assert run.main(_demo(tmp_path), str(wd), vfi_base=VFI_BASE) == summary
   out = capsys.readouterr().out
   assert "this run is complete" in out and "--reevaluate" in out and "0.500" in out
+  assert f"trained weights: {wd / 'weights'}" in out
   assert {p: os.stat(wd / p).st_mtime_ns for p in os.listdir(wd)} == before
   longer = _demo(tmp_path)
   longer.total_steps = 600  # a longer run is not finished
-  assert run.finished_run(run.teacher_config(longer, str(wd))[0], str(wd)) is None
+  assert run.finished_run(longer, str(wd)) is None
 
 
 def test_a_bad_size_is_one_line_before_anything_runs(tmp_path):

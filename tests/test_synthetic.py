@@ -169,12 +169,17 @@ def test_moving_cars_carry_their_texture():
   assert warp[sel].mean() < 0.3 * static_warp[sel].mean()
 
 
-def test_tfds_builder_generates_and_reads_back(tmp_path):
+def test_tfds_builder_generates_and_reads_back(tmp_path, capsys):
   from mono_vifi_jax.data import synthetic_tfds
   import tensorflow_datasets as tfds
 
   builder = synthetic_tfds.prepare(str(tmp_path), "tiny")
   assert str(tmp_path) in str(builder.data_dir)
+  # Our own lines, not TFDS's "Downloading and preparing dataset Unknown size ...".
+  out = capsys.readouterr().out
+  assert "building the frame store mono_vifi_synthetic" in out and "Downloading" not in out
+  synthetic_tfds.prepare(str(tmp_path), "tiny")
+  assert capsys.readouterr().out == ""  # a built store is reused silently
   cfg = builder.builder_config
   train = tfds.data_source("mono_vifi_synthetic/tiny", split="train",
                            data_dir=str(tmp_path / synthetic_tfds.TFDS_SUBDIR))

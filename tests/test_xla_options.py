@@ -19,9 +19,27 @@ def test_jit_works_at_top_level_and_inside_other_transformations():
   np.testing.assert_allclose(jax.vmap(f)(x[:, None])[:, 0], want, rtol=1e-6)
 
 
-def test_lowering_keeps_the_cpu_options():
-  f = xla_options.jit(lambda x: x + 1.0)
-  opts = xla_options.compiler_options()
+def _compiled_options(lowered):
+  """The compiler options a lowered program is compiled with (jax keeps them on the lowering)."""
+  return dict(lowered._lowering._compiler_options_kvs or ())  # pylint: disable=protected-access
+
+
+def test_lowering_keeps_the_cpu_options(monkeypatch):
+  x = jnp.zeros(3)
+  lowered = xla_options.jit(lambda x: x + 1.0).lower(x)
   if jax.default_backend() == "cpu":
-    assert opts is None or opts == xla_options.CPU_OPTIONS
-  assert f.lower(jnp.zeros(3)).compile()(jnp.zeros(3)).shape == (3,)
+    # This jaxlib knows the option (the probe compiled with it), so the program carries it.
+    assert xla_options.compiler_options() == xla_options.CPU_OPTIONS
+    assert _compiled_options(lowered) == xla_options.CPU_OPTIONS
+  else:
+    assert _compiled_options(lowered) == {}
+  assert lowered.compile()(x).shape == (3,)
+  assert _compiled_options(jax.jit(lambda x: x + 1.0).lower(x)) == {}  # a plain jit has none
+  # MONO_VIFI_XLA_DEFAULTS=0 compiles with XLA's defaults.
+  monkeypatch.setenv("MONO_VIFI_XLA_DEFAULTS", "0")
+  xla_options.compiler_options.cache_clear()
+  try:
+    assert _compiled_options(xla_options.jit(lambda x: x + 2.0).lower(x)) == {}
+  finally:
+    monkeypatch.undo()
+    xla_options.compiler_options.cache_clear()

@@ -99,13 +99,10 @@ from PIL import Image
 import tensorflow_datasets as tfds
 from tqdm import tqdm
 
+from mono_vifi_jax import affine as _affine
 from mono_vifi_jax.data import augment
 from mono_vifi_jax.data.errors import DataError
 
-try:  # The affine helpers are optional so that the readers work without them.
-  from mono_vifi_jax import affine as _affine
-except ImportError:  # pragma: no cover - affine.py is part of the package.
-  _affine = None
 
 PathLike = Union[str, os.PathLike]
 Batch = Dict[str, np.ndarray]

@@ -12,11 +12,11 @@ import jax
 import jax.numpy as jnp
 
 from mono_vifi_jax.models.layers import Conv3x3, ConvBlock
+from mono_vifi_jax.models.resnet import NUM_CH_ENC as RESNET_NUM_CH_ENC
 from mono_vifi_jax.warp import upsample_nearest
 
 Array = jax.Array
 
-RESNET_NUM_CH_ENC = (64, 64, 128, 256, 512)
 RESNET_NUM_CH_DEC = (16, 32, 64, 128, 256)
 
 

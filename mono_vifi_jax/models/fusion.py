@@ -28,11 +28,10 @@ import jax.numpy as jnp
 
 from mono_vifi_jax.flow_encoding import encoded_channels, fourier_encode
 from mono_vifi_jax.models.layers import ConvBlock1x1
+from mono_vifi_jax.models.resnet import NUM_CH_ENC as RESNET_NUM_CH_ENC
 from mono_vifi_jax.warp import flow_warp, resize_bilinear
 
 Array = jax.Array
-
-RESNET_NUM_CH_ENC = (64, 64, 128, 256, 512)
 
 
 def halve_flow(flow: Array) -> Array:

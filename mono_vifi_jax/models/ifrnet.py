@@ -36,6 +36,10 @@ from mono_vifi_jax import weights
 from mono_vifi_jax.models.layers import Conv2d, ConvTranspose2d, PReLU
 from mono_vifi_jax.warp import flow_warp, resize_bilinear
 
+# The time of the frame Mono-ViFI interpolates: the middle of its two neighbours
+# (``embt`` of every call, in training, in the depth step and at evaluation).
+EMBT = 0.5
+
 Array = jax.Array
 
 DEFAULT_SCALE_FACTOR = (1.0, 0.5)
