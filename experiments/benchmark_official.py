@@ -140,8 +140,10 @@ def import_official_trainer(repo: str, config: str, shims: list):
   return train, nets
 
 
-def build_trainer(train, nets, height: int, width: int, batch_size: int, seed: int):
-  """A ``train.Trainer`` with the networks, optimiser and loss layers of ``__init__``."""
+def build_trainer(train, nets, height: int, width: int, batch_size: int, seed: int,
+                  device: str = "cpu"):
+  """A ``train.Trainer`` with the networks, optimiser and loss layers of ``__init__``,
+  on the torch ``device``."""
   import copy  # pylint: disable=import-outside-toplevel
   import torch  # pylint: disable=import-outside-toplevel
 
@@ -161,23 +163,25 @@ def build_trainer(train, nets, height: int, width: int, batch_size: int, seed: i
   models["pose"] = pose.PoseDecoder(models["pose_encoder"].num_ch_enc, num_input_features=1,
                                     num_frames_to_predict_for=2)
   tr = train.Trainer.__new__(train.Trainer)
-  tr.opt, tr.device, tr.models = opt, torch.device("cpu"), models
+  for m in models.values():
+    m.to(device)
+  tr.opt, tr.device, tr.models = opt, torch.device(device), models
   tr.num_pose_frames, tr.use_pose_net = 2, True
   # The same parameter list as __init__ (the shared encoder appears twice: docs/conventions.md §2).
   tr.parameters_to_train = [p for k in models for p in models[k].parameters()]
-  tr.model_vfi_train = nets["IFRNet"].IFRNet(scale="large").eval()
+  tr.model_vfi_train = nets["IFRNet"].IFRNet(scale="large").eval().to(device)
   tr.model_optimizer = torch.optim.AdamW(tr.parameters_to_train, lr=opt.learning_rate,
                                          betas=(opt.beta1, opt.beta2),
                                          weight_decay=opt.weight_decay)
-  tr.ssim = train.SSIM()
-  tr.backproject_depth = train.BackprojectDepth(batch_size, height, width)
-  tr.project_3d = train.Project3D(batch_size, height, width)
+  tr.ssim = train.SSIM().to(device)
+  tr.backproject_depth = train.BackprojectDepth(batch_size, height, width).to(device)
+  tr.project_3d = train.Project3D(batch_size, height, width).to(device)
   for m in models.values():
     m.train()
   return tr
 
 
-def random_inputs(height: int, width: int, batch_size: int, seed: int):
+def random_inputs(height: int, width: int, batch_size: int, seed: int, device: str = "cpu"):
   """The official batch dict: random frames, KITTI-like K, a 5° affine view of a 0.8 crop."""
   import torch  # pylint: disable=import-outside-toplevel
   g = torch.Generator().manual_seed(seed)
@@ -203,7 +207,7 @@ def random_inputs(height: int, width: int, batch_size: int, seed: int):
   # The restored affine depth is zero outside the crop box: mask it out there.
   inputs["valid_mask_cons"] = torch.zeros(b, 1, h, w)
   inputs["valid_mask_cons"][:, :, y0 + 4:y0 + bh - 4, x0 + 4:x0 + bw - 4] = 1.0
-  return inputs
+  return {k: v.to(device) for k, v in inputs.items()}
 
 
 def our_step(height: int, width: int, batch_size: int):
@@ -228,29 +232,36 @@ def our_step(height: int, width: int, batch_size: int):
   return run
 
 
-def official_inference(tr, nets, mode: str, height: int, width: int, seed: int):
-  """The official single- or multi-frame forward pass at batch 1, as a no-argument callable."""
+def official_inference(tr, nets, mode: str, height: int, width: int, seed: int,
+                       device: str = "cpu"):
+  """The official single- or multi-frame forward pass at batch 1, as a no-argument
+  callable that returns when the result is computed (on ``device``)."""
   import torch  # pylint: disable=import-outside-toplevel
   md2 = nets["monodepth2"]
   torch.manual_seed(seed)
-  encoder = md2.DepthEncoder(18, False).eval()
-  decoder = md2.DepthDecoder(encoder.num_ch_enc, range(1)).eval()
+  encoder = md2.DepthEncoder(18, False).eval().to(device)
+  decoder = md2.DepthDecoder(encoder.num_ch_enc, range(1)).eval().to(device)
   g = torch.Generator().manual_seed(seed)
-  imgs = [torch.rand(1, 3, height, width, generator=g) for _ in range(3)]
+  imgs = [torch.rand(1, 3, height, width, generator=g).to(device) for _ in range(3)]
+  sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
   if mode == "single":
     def run():
       with torch.no_grad():
-        return decoder(encoder(imgs[1]))[("disp", 0)]
+        out = decoder(encoder(imgs[1]))[("disp", 0)]
+      sync()
+      return out
     return run
-  fusion = nets["fusion_module"].FusionModule(tr.opt, encoder.num_ch_enc).eval()
-  vfi = nets["IFRNet"].IFRNet(scale="small").eval()
-  embt = torch.full((1, 1, 1, 1), 0.5)
+  fusion = nets["fusion_module"].FusionModule(tr.opt, encoder.num_ch_enc).eval().to(device)
+  vfi = nets["IFRNet"].IFRNet(scale="small").eval().to(device)
+  embt = torch.full((1, 1, 1, 1), 0.5).to(device)
 
   def run_multi():
     with torch.no_grad():
       flow_prev, flow_next, mask = vfi(imgs[0], imgs[2], embt, onlyFlow=True)
       feats = [encoder(imgs[0]), encoder(imgs[1]), encoder(imgs[2])]
-      return decoder(fusion(feats, [flow_prev, flow_next], mask))[("disp", 0)]
+      out = decoder(fusion(feats, [flow_prev, flow_next], mask))[("disp", 0)]
+    sync()
+    return out
   return run_multi
 
 
@@ -300,8 +311,11 @@ def run_official(args) -> dict:
     torch.set_num_threads(args.threads)
   shims = []
   train, nets = import_official_trainer(args.official_repo, args.config, shims)
-  tr = build_trainer(train, nets, args.height, args.width, args.batch_size, args.seed)
-  inputs = random_inputs(args.height, args.width, args.batch_size, args.seed)
+  if args.torch_device.startswith("cuda") and not torch.cuda.is_available():
+    raise SystemExit(f"error: --torch_device {args.torch_device}: this torch has no CUDA")
+  tr = build_trainer(train, nets, args.height, args.width, args.batch_size, args.seed,
+                     args.torch_device)
+  inputs = random_inputs(args.height, args.width, args.batch_size, args.seed, args.torch_device)
   loss = None
 
   def step():
@@ -314,7 +328,8 @@ def run_official(args) -> dict:
     return float(losses["loss"])
 
   if args.mode != "step":
-    step = official_inference(tr, nets, args.mode, args.height, args.width, args.seed)
+    step = official_inference(tr, nets, args.mode, args.height, args.width, args.seed,
+                              args.torch_device)
   ours = our_step(args.height, args.width, args.batch_size) if args.alternate else None
   for _ in range(2):
     step()
@@ -345,13 +360,19 @@ def run_official(args) -> dict:
       "config": args.config, "height": args.height, "width": args.width,
       "batch_size": args.batch_size if args.mode == "step" else 1,
       "vfi_size": "large" if args.mode == "step" else ("small" if args.mode == "multi" else None),
-      "backbone": "ResNet18", "device_kind": "cpu", "torch": torch.__version__,
+      "backbone": "ResNet18", "device_kind": (torch.cuda.get_device_name(args.torch_device)
+                                              if args.torch_device.startswith("cuda") else "cpu"),
+      "torch": torch.__version__,
       "threads": torch.get_num_threads(), "sec_per_step": round(sec, 4),
       "samples_per_sec": round((args.batch_size if args.mode == "step" else 1) / sec, 3),
       "step_times": [round(t, 4) for t in walls],
-      "cpu_sec_per_step": round(float(np.median(cpus)), 4), "peak_memory_bytes": peak_rss_bytes(),
-      "peak_memory_kind": "host peak RSS", "shims": shims,
+      "cpu_sec_per_step": round(float(np.median(cpus)), 4), "shims": shims,
   }
+  if args.torch_device.startswith("cuda"):
+    result.update(peak_memory_bytes=int(torch.cuda.max_memory_allocated(args.torch_device)),
+                  peak_memory_kind="torch.cuda.max_memory_allocated")
+  else:
+    result.update(peak_memory_bytes=peak_rss_bytes(), peak_memory_kind="host peak RSS")
   if args.mode == "step":
     result["loss"] = loss
   if args.profile:
@@ -391,7 +412,8 @@ def run_both(args) -> dict:
                   "--official_repo", args.official_repo, "--config", args.config,
                   "--mode", args.mode, "--height", str(args.height), "--width", str(args.width),
                   "--batch_size", str(args.batch_size), "--steps", str(args.steps),
-                  "--threads", str(args.threads), "--seed", str(args.seed)]
+                  "--threads", str(args.threads), "--seed", str(args.seed),
+                  "--torch_device", args.torch_device]
   ours_cmd = [sys.executable, os.path.join(here, "benchmark.py"), "--mode", args.mode,
               f"--config.height={args.height}", f"--config.width={args.width}",
               f"--steps={args.steps}"]
@@ -434,6 +456,8 @@ def main(argv=None) -> int:
   parser.add_argument("--side", choices=("both", "official"), default="both",
                       help="both sides in separate processes, or only the official one here")
   parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+  parser.add_argument("--torch_device", default="cpu",
+                      help="the official side's torch device (cpu, cuda, cuda:1, ...)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--alternate", action="store_true",
                       help="alternate with our jitted step in this process (needs JAX)")

@@ -34,8 +34,14 @@ def program_memory(compiled):
   return {k.replace("_size_in_bytes", ""): int(getattr(m, k)) for k in keys if hasattr(m, k)}
 
 
-def compile_step(config):
+def compile_step(config, devices=None, batch_size=None):
   """The fused train step for ``config`` on a fixed random batch, compiled.
+
+  Args:
+    config: a depth config (``configs/depth.py``).
+    devices: the devices of the data mesh (default: all).
+    batch_size: the global batch (default ``config.batch_size``); a multiple of
+      ``len(devices)``.
 
   Returns ``(compiled, state, batch, compile_seconds)``; ``compiled(state,
   batch)`` returns ``(state, metrics)`` and donates the state.
@@ -48,16 +54,56 @@ def compile_step(config):
 
   nets = trainer.build_networks(config)
   tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
-  state = ts.create_train_state(nets.init(jax.random.PRNGKey(0), config.height, config.width),
-                                jax.random.PRNGKey(1), tx)
-  step = ts.jit_train_step(mesh=ts.make_data_mesh(), nets=nets, tx=tx,
+  mesh = ts.make_data_mesh(devices)
+  state = ts.replicate(jax.device_get(ts.create_train_state(
+      nets.init(jax.random.PRNGKey(0), config.height, config.width), jax.random.PRNGKey(1), tx)),
+      mesh)
+  step = ts.jit_train_step(mesh=mesh, nets=nets, tx=tx,
                            schedule=ts.step_decay_schedule(config.lr, 1000, [15]),
                            encoder_double_update=config.encoder_double_update,
                            use_affine=config.use_affine, lamda=config.lamda)
-  batch = fake.random_batch(config.height, config.width, config.batch_size)
+  batch_size = config.batch_size if batch_size is None else int(batch_size)
+  if batch_size % mesh.devices.size:
+    raise ValueError(f"batch {batch_size} is not divisible by {mesh.devices.size} devices")
+  sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  batch = jax.device_put(fake.random_batch(config.height, config.width, batch_size), sharded)
   t0 = time.time()
   compiled = step.lower(state, batch).compile()
   return compiled, state, batch, time.time() - t0
+
+
+# Bytes per element of the HLO element types a collective may move.
+_HLO_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2, "f32": 4,
+              "s32": 4, "u32": 4, "f64": 8, "s64": 8, "u64": 8, "c64": 8, "c128": 16}
+COLLECTIVES = ("all-reduce", "all-gather", "reduce-scatter", "all-to-all", "collective-permute")
+
+
+def collective_bytes(hlo_text: str):
+  """``{collective: bytes}`` that a compiled program's collectives produce per call,
+  read from its optimised HLO (``compiled.as_text()``): the result shapes of every
+  ``all-reduce``, ``all-gather``, ``reduce-scatter``, ``all-to-all`` and
+  ``collective-permute`` (an asynchronous ``-start``/``-done`` pair counts once,
+  at its start). Empty for a one-device program."""
+  import re  # pylint: disable=import-outside-toplevel
+  out = {}
+  op_re = re.compile(r"=\s*(\(.*?\)|\S+)\s+(" + "|".join(COLLECTIVES) + r")(-start)?\(")
+  shape_re = re.compile(r"\b(" + "|".join(_HLO_BYTES) + r")\[([0-9,]*)\]")
+  for line in hlo_text.splitlines():
+    m = op_re.search(line)
+    if not m:
+      continue
+    result_type, op = m.group(1), m.group(2)
+    shapes = shape_re.findall(result_type)
+    if m.group(3) and op in ("all-gather", "collective-permute") and len(shapes) >= 2:
+      shapes = shapes[len(shapes) // 2:]  # an async start's (operands, results): the results
+    size = 0
+    for dtype, dims in shapes:
+      n = 1
+      for d in filter(None, dims.split(",")):
+        n *= int(d)
+      size += n * _HLO_BYTES[dtype]
+    out[op] = out.get(op, 0) + size
+  return out
 
 
 INFERENCE_MODES = ("single", "multi")

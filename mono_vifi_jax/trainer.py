@@ -10,10 +10,9 @@ function of (seed, step), so restarting in the same workdir continues as if
 never interrupted.
 """
 
-import json
 import os
 import time
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Tuple
 
 import jax
 import jax.numpy as jnp

@@ -28,6 +28,7 @@ def _nets(name):
   return mono_vifi.Networks.build(name, height=h, width=w, vfi_size=fx.VFI_SIZE)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["litemono", "dhrnet"])
 def test_one_train_step_then_predict(name, tmp_path):
   nets = _nets(name)

@@ -55,6 +55,7 @@ def _states_equal(a, b):
   assert not differ, f"{len(differ)} leaves differ, e.g. {differ[:3]}"
 
 
+@pytest.mark.slow
 def test_a_run_killed_between_checkpoints_resumes_bit_for_bit(tmp_path, data_dir):
   """Four steps straight, or killed (SIGKILL) after step 3 and run again from
   checkpoint 2, each in its own process: the same logged rows and the same final

@@ -497,7 +497,7 @@ def check_size(height: int, width: int) -> None:
   for name, v in (("height", height), ("width", width)):
     if not isinstance(v, (int, np.integer)) or v <= 0 or v % SIZE_MULTIPLE:
       raise DataError(f"{name}={v!r}", f"the network input size must be a positive multiple of "
-                      f"{SIZE_MULTIPLE}", f"Use e.g. 640x192, 1024x320 or 512x192")
+                      f"{SIZE_MULTIPLE}", "Use e.g. 640x192, 1024x320 or 512x192")
 
 
 def pixel_intrinsics(K_norm: np.ndarray, height: int, width: int) -> np.ndarray:
