@@ -21,6 +21,9 @@ Module names mirror the PyTorch attribute names, so the dotted path of a Flax
 module equals the key prefix of the corresponding PyTorch module.
 """
 
+import contextlib
+import contextvars
+import functools
 import math
 from typing import Any, Optional, Sequence, Tuple, Union
 
@@ -289,11 +292,31 @@ class Conv1x1(nn.Module):
 _POOL_PAD = ((0, 0), (1, 1), (1, 1), (0, 0))
 
 
+# Set (by ``portable_ops``) while a program is traced for export: ops then take
+# the form that exporters translate, with the same values.
+_PORTABLE = contextvars.ContextVar("mono_vifi_portable_ops", default=False)
+
+
+@contextlib.contextmanager
+def portable_ops():
+  """Traces inside use export-friendly forms of a few ops, bit-identical in value.
+
+  The max-pool becomes the maximum of its nine strided taps instead of a
+  ``reduce_window`` (ONNX converters turn an NHWC ``reduce_window`` into a
+  pooling kernel over all four axes, which onnxruntime refuses). The taps form
+  is 2.5× slower on the CPU, so training keeps ``reduce_window``.
+  """
+  token = _PORTABLE.set(True)
+  try:
+    yield
+  finally:
+    _PORTABLE.reset(token)
+
+
 def _max_pool_3x3_s2(x: Array) -> Array:
   return lax.reduce_window(x, -jnp.inf, lax.max, (1, 3, 3, 1), (1, 2, 2, 1), _POOL_PAD)
 
 
-@jax.custom_vjp
 def max_pool_3x3_s2(x: Array) -> Array:
   """``nn.MaxPool2d(3, stride=2, padding=1)`` on ``[N, H, W, C]``: the padding is −inf.
 
@@ -309,7 +332,17 @@ def max_pool_3x3_s2(x: Array) -> Array:
   jitted step XLA may recompute the input (BatchNorm, ReLU) in two fusions
   whose roundings differ by an ulp, and an equality test then misses the
   maximum and drops its gradient.
+
+  Inside ``portable_ops`` it is the maximum of the nine strided taps (the same
+  values, and JAX's own gradient).
   """
+  if _PORTABLE.get():
+    return functools.reduce(jnp.maximum, _pool_taps(x))
+  return _max_pool_vjp(x)
+
+
+@jax.custom_vjp
+def _max_pool_vjp(x: Array) -> Array:
   return _max_pool_3x3_s2(x)
 
 
@@ -347,7 +380,7 @@ def _max_pool_bwd(res, g):
   return (gx[:, 1:-1, 1:-1],)
 
 
-max_pool_3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)
+_max_pool_vjp.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 
 def avg_pool_3x3_s2(x: Array) -> Array:
