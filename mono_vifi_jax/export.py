@@ -92,8 +92,8 @@ def export_onnx(pred: predictor_lib.Predictor, model: str, path: str, batch: int
 def run_onnx(path: str, frames: np.ndarray) -> np.ndarray:
   """The disparity of an exported ONNX model in onnxruntime (CPU)."""
   import onnxruntime  # pylint: disable=import-outside-toplevel
-  session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
-  return np.asarray(session.run(None, {"frames": np.asarray(frames, np.float32)})[0])
+  runtime = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+  return np.asarray(runtime.run(None, {"frames": np.asarray(frames, np.float32)})[0])
 
 
 def max_rel_error(got: np.ndarray, want: np.ndarray) -> float:
