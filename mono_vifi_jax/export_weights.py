@@ -16,23 +16,13 @@ import argparse
 import json
 import os
 import sys
-from typing import Any, Dict, Optional
+from typing import Optional
 
 import orbax.checkpoint as ocp
 
 from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import pretrained_io
-
-
-def checkpoint_variables(state: Dict[str, Any]) -> Dict[str, Any]:
-  """``{network: variables}`` of a restored train state (``TrainState`` fields as a dict)."""
-  out = {}
-  for name, params in state["params"].items():
-    out[name] = {"params": params}
-    if name in state["batch_stats"]:
-      out[name]["batch_stats"] = state["batch_stats"][name]
-  out["vfi"] = dict(state["vfi"])
-  return out
+from mono_vifi_jax.evaluation import predictor as predictor_lib
 
 
 def export(workdir: str, output: str, step: Optional[int] = None) -> str:
@@ -58,7 +48,8 @@ def export(workdir: str, output: str, step: Optional[int] = None) -> str:
                             f"{', '.join(map(str, steps))})")
   with ocp.StandardCheckpointer() as ckpt:
     state = ckpt.restore(os.path.join(directory, str(step), "default"))
-  variables = checkpoint_variables(state)
+  variables = predictor_lib.variables_from_state(state["params"], state["batch_stats"],
+                                                 state["vfi"])
   return pretrained_io.save_pretrained(output, variables, {
       "backbone": config["backbone"], "height": config["height"], "width": config["width"],
       "vfi_size": config["vfi_size"], "config": config.get("name"), "step": step,
