@@ -1,5 +1,6 @@
 """Shared test settings: small CPU compiles, deterministic numpy seeds."""
 
+import gc
 import os
 
 # Tests run two xdist workers on two cores: one compute thread each.
@@ -23,3 +24,17 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 @pytest.fixture
 def rng():
   return np.random.default_rng(0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+  """Frees each module's compiled executables and traces when it ends.
+
+  An xdist worker runs dozens of modules, each compiling its own steps; kept
+  alive, their executables grow the worker by gigabytes, and a worker that is
+  the largest process when the subprocess tests (jax.distributed, resume,
+  scaling) start is the one the kernel's OOM killer ends.
+  """
+  yield
+  jax.clear_caches()
+  gc.collect()

@@ -43,9 +43,12 @@ def test_two_processes_match_one(tmp_path):
     log.close()
   for i, (p, out) in enumerate(zip(procs, outputs)):
     assert p.returncode == 0, f"process {i} failed:\n{out[-2500:]}\nother:\n{outputs[1 - i][-1500:]}"
-  a, b = np.load(single), np.load(multi)
+  with np.load(single) as f:
+    a = dict(f)
+  with np.load(multi) as f:
+    b = dict(f)
   np.testing.assert_allclose(b["losses"], a["losses"], rtol=1e-5)
-  names = [k for k in a.files if k != "losses"]
+  names = [k for k in a if k != "losses"]
   assert len(names) > 100
   # Decoders, fusion and pose networks agree to 1e-5 relative. The shared
   # encoder gets a looser bound: many of its gradients are noise-level
