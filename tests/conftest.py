@@ -2,6 +2,7 @@
 
 import gc
 import os
+import warnings
 
 # Tests run two xdist workers on two cores: one compute thread each.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
@@ -37,4 +38,8 @@ def _release_compiled_programs():
   """
   yield
   jax.clear_caches()
-  gc.collect()
+  with warnings.catch_warnings():
+    # A handle a test left open would warn here, at a time of the collector's choosing,
+    # and be reported against whichever test runs next.
+    warnings.simplefilter("ignore", ResourceWarning)
+    gc.collect()
