@@ -41,7 +41,7 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c.variant = arg
 
   # Data: a frame store (pipeline.open_split) and its splits.
-  c.dataset = "kitti"           # "kitti" | "cityscapes" | "synthetic"
+  c.dataset = "kitti"           # "kitti" | "cityscapes" | "folder" | "synthetic"
   c.data_dir = ""               # frame store directory; synthetic: where to build it
   c.synthetic_config = "small"  # synthetic_tfds config (dataset="synthetic" only)
   c.split = "train"

@@ -62,8 +62,15 @@ def teacher_config(config: ml_collections.ConfigDict, workdir: str,
       vfi_config.synthetic_config = config.dataset.synthetic_config
       vfi_config.data_dir = config.dataset.data_dir or os.path.join(workdir, "data")
     else:
+      if not config.dataset.store_dir:
+        raise ValueError(f"dataset.name={config.dataset.name!r} needs --config.dataset.store_dir="
+                         "<the frame store experiments/build_dataset.py printed>")
       vfi_config.dataset = config.dataset.name
       vfi_config.data_dir = config.dataset.store_dir
+      vfi_config.split = config.dataset.train_split
+      # The teacher's PSNR evaluation needs a held-out split; a store without one skips it.
+      if vfi_config.eval_split not in data_pipeline.store_splits(config.dataset.store_dir):
+        vfi_config.eval_split = ""
   config = ml_collections.ConfigDict(config.to_dict())
   config.vfi_weights = os.path.join(workdir, VFI_DIR, vfi_training.WEIGHTS_DIR)
   return config, vfi_config

@@ -54,7 +54,7 @@ EMBT = ifrnet.EMBT  # the interpolated frame is the temporal middle
 CLIP_EPS = 1e-6  # torch clip_grad_norm_: coef = max_norm / (norm + 1e-6)
 WEIGHTS_DIR = "vfi_weights"
 EVAL_FILE = "eval_vfi.json"
-DATASETS = ("kitti", "cityscapes", "synthetic")
+DATASETS = ("kitti", "cityscapes", "folder", "synthetic")
 
 
 # ----------------------------------------------------------------------------
@@ -526,8 +526,8 @@ def open_splits(config, workdir: str) -> Tuple[pipeline.FrameSplit, Optional[pip
 
   ``dataset="synthetic"`` builds (once) the synthetic world store
   ``synthetic_config`` under ``data_dir`` (default ``<workdir>/data``);
-  ``"kitti"``/``"cityscapes"`` open the frame store at ``data_dir`` (the
-  directory ``kitti.build_kitti`` / ``cityscapes.build_cityscapes`` returned).
+  ``"kitti"``/``"cityscapes"``/``"folder"`` open the frame store at
+  ``data_dir`` (the directory ``experiments/build_dataset.py`` printed).
   """
   if config.dataset not in DATASETS:
     raise ValueError(f"dataset must be one of {DATASETS}, got {config.dataset!r}")
@@ -538,7 +538,7 @@ def open_splits(config, workdir: str) -> Tuple[pipeline.FrameSplit, Optional[pip
   else:
     if not config.data_dir:
       raise ValueError(f"dataset={config.dataset!r} needs --config.data_dir=<frame store directory> "
-                       "(built with mono_vifi_jax.data.kitti.build_kitti or cityscapes.build_cityscapes)")
+                       "(the directory experiments/build_dataset.py printed)")
     store = config.data_dir
   train = pipeline.open_split(store, config.split)
   evaluation = pipeline.open_split(store, config.eval_split) if config.eval_split else None

@@ -108,3 +108,33 @@ def test_a_bad_size_is_one_line_before_anything_runs(tmp_path):
   assert out.returncode == 1
   assert out.stderr.strip().splitlines()[-1].startswith("error: height=90"), out.stderr
   assert "Traceback" not in out.stderr and not (tmp_path / "w").exists()
+
+
+def test_a_folder_store_gets_a_teacher(tmp_path):
+  """configs/folder.py with pretrain_vfi: the teacher trains on the store's train split, at
+  the depth size with derived crops; a store without a 'val' split skips the PSNR evaluation."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from PIL import Image  # pylint: disable=import-outside-toplevel
+  from configs import folder as folder_config  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import folder  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(0)
+  videos = tmp_path / "videos" / "seq" / "image"
+  videos.mkdir(parents=True)
+  for i in range(4):
+    Image.fromarray(rng.integers(0, 256, (24, 40, 3), dtype=np.uint8)).save(videos / f"{i:03d}.png")
+  np.savetxt(tmp_path / "videos" / "seq" / "intrinsics.txt", [[20, 0, 20], [0, 24, 12], [0, 0, 1]])
+  store = folder.build_folder(tmp_path / "videos", tmp_path / "stores")
+  c = folder_config.get_config()
+  c.pretrain_vfi = True
+  c.height, c.width = 64, 96
+  with pytest.raises(ValueError, match=r"needs --config\.dataset\.store_dir="):
+    run.teacher_config(c, str(tmp_path / "run"), VFI_BASE)
+  c.dataset.store_dir = str(store)
+  _, vfi_config = run.teacher_config(c, str(tmp_path / "run"), VFI_BASE)
+  assert (vfi_config.dataset, vfi_config.data_dir, vfi_config.split) == ("folder", str(store), "train")
+  assert (vfi_config.height, vfi_config.width, vfi_config.crop_height, vfi_config.crop_width) == (
+      64, 96, 48, 64)
+  assert vfi_config.eval_split == ""
+  train, evaluation = vfi_training.open_splits(vfi_config, str(tmp_path / "run" / "vfi"))
+  assert len(train) == 2 and evaluation is None

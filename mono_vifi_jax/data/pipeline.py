@@ -436,6 +436,15 @@ def triplets_from_sequences(sequence: Sequence, frame_index: Sequence) -> np.nda
   return np.array(out, np.int64).reshape(-1, 3)
 
 
+def store_splits(store_dir: PathLike) -> List[str]:
+  """The names of a frame store's splits, sorted."""
+  store_dir = pathlib.Path(store_dir)
+  if not (store_dir / "dataset_info.json").is_file():
+    raise DataError(store_dir, "not a frame store (no dataset_info.json)",
+                    "Pass the directory that experiments/build_dataset.py printed")
+  return sorted(tfds.builder_from_directory(os.fspath(store_dir)).info.splits)
+
+
 def open_split(store_dir: PathLike, split: str) -> FrameSplit:
   """Opens one split of a frame store (``build_store``'s, or any per-frame TFDS store).
 
