@@ -12,7 +12,8 @@ records the compile time, the median step time over ``--steps`` calls after the
 first, samples/s, the scaling efficiency (weak: samples/s ÷ (n × one device's);
 strong: one device's step time ÷ (n × this step time)), XLA's per-device
 program memory and the bytes the compiled program's collectives move per step,
-read from its optimised HLO. It writes ``scaling.json`` and ``scaling.png``
+read from its optimised HLO, beside the gradients' bytes (what a data-parallel
+step all-reduces). It writes ``scaling.json`` and ``scaling.png``
 (samples/s and efficiency against devices) to ``--output``. Random weights and
 a fixed random batch: the input pipeline is not timed. On several hosts, start
 it on each with ``--coordinator``, ``--num_processes`` and ``--process_id``.
@@ -68,6 +69,8 @@ def measure(config, devices, batch_size, steps):
   import jax
   from mono_vifi_jax import benchmarking
   compiled, state, batch, compile_s = benchmarking.compile_step(config, devices, batch_size)
+  # What a data-parallel step must all-reduce each step: one gradient per trained parameter.
+  gradient_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state.params))
   holder = {"state": state}
 
   def run():
@@ -80,7 +83,7 @@ def measure(config, devices, batch_size, steps):
           "per_device_batch": batch_size // len(devices), "compile_s": round(compile_s, 2),
           "sec_per_step": round(sec, 4), "step_times": [round(t, 4) for t in times],
           "samples_per_sec": round(batch_size / sec, 3),
-          "program_bytes_per_device": program,
+          "program_bytes_per_device": program, "gradient_bytes": int(gradient_bytes),
           "collective_bytes_per_step": benchmarking.collective_bytes(compiled.as_text())}
 
 

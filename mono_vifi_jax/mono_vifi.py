@@ -38,6 +38,7 @@ import jax.numpy as jnp
 from mono_vifi_jax import affine, geometry, losses, xla_options
 from mono_vifi_jax.models import backbones
 from mono_vifi_jax.models import ifrnet
+from mono_vifi_jax.models import layers
 from mono_vifi_jax.models.ifrnet import IFRNet
 from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
 
@@ -148,40 +149,99 @@ BN_MOMENTUM = 0.1  # PyTorch's default, used by every BatchNorm here.
 DROPOUT_STREAM = 1  # drop-path keys come from fold_in(step rng, DROPOUT_STREAM)
 
 
-def _stacked_calls(module, variables, xs, *, train: bool, rngs=None):
+SHARD_AXIS = "data_shards"  # the vmapped axis of ``map_calls``'s batch blocks
+
+
+def map_calls(fn, *args, data_shards: int = 1, keys=None, invariant=None):
+  """``jax.vmap(fn)`` over the leading call axis of ``args`` (leaves ``[K, B, ...]``).
+
+  ``jax.vmap`` over the call axis keeps one copy of a network in the XLA
+  program (instead of K) while every call still normalises with its *own*
+  batch statistics. JAX batches a vmapped convolution by merging the call axis
+  into the batch axis, call-major: ``[K, B] → [K·B]``. With ``data_shards``
+  D > 1 the batch axis is split over D devices, and a merged axis whose
+  *minor* factor is the sharded one is not a tiled sharding: GSPMD would
+  all-gather the activations in front of every convolution and every device
+  would compute every sample (docs/scaling.md). So the batch is cut into D
+  equal blocks made the major axis, ``[D, K, B/D, ...]``, and ``fn`` is vmapped
+  over calls inside a vmap over blocks (axis ``SHARD_AXIS``, over which
+  BatchNorm takes its statistics: those of each call's whole batch, as one
+  device's program). A convolution then sees ``[D·K·B/D]``, block-major, and
+  stays sharded. With D = 1 this is ``jax.vmap(fn)(*args)``.
+
+  Args:
+    fn: one call, ``fn(*per_call_args, [key])``.
+    *args: pytrees with leaves ``[K, B, ...]``.
+    data_shards: D, the number of devices the batch axis is split over.
+    keys: optional ``[K]`` PRNG keys, one per call, passed as ``fn``'s last
+      argument; each block gets ``fold_in(key, block)`` (so with D > 1 a
+      random draw inside ``fn`` differs from the one-device program's).
+    invariant: optional pytree prefix of ``fn``'s output, True where an output
+      has no batch axis and is the same for every block (e.g. BatchNorm
+      statistics); it is returned once, ``[K, ...]``.
+
+  Returns:
+    ``fn``'s outputs with a leading K axis (then ``B`` where batched).
+  """
+  with_keys = () if keys is None else (keys,)
+  if data_shards == 1:
+    return jax.vmap(fn)(*args, *with_keys)
+  d = data_shards
+
+  def split(x):  # [K, B, ...] -> [D, K, B/D, ...]
+    if x.shape[1] % d:
+      raise ValueError(f"batch of {x.shape[1]} does not split over {d} devices")
+    return jnp.swapaxes(x.reshape(x.shape[0], d, x.shape[1] // d, *x.shape[2:]), 0, 1)
+
+  def merge(y):  # [D, K, B/D, ...] -> [K, B, ...]
+    y = jnp.swapaxes(y, 0, 1)
+    return y.reshape(y.shape[0], -1, *y.shape[3:])
+
+  blocks = jax.tree_util.tree_map(split, args)
+  if keys is not None:
+    with_keys = (jax.vmap(lambda i: jax.vmap(lambda k: jax.random.fold_in(k, i))(keys))(
+        jnp.arange(d)),)
+  out_axes = 0 if invariant is None else jax.tree_util.tree_map(
+      lambda inv: None if inv else 0, invariant)
+  with layers.batch_norm_over(SHARD_AXIS):
+    out = jax.vmap(jax.vmap(fn), axis_name=SHARD_AXIS, out_axes=out_axes)(*blocks, *with_keys)
+  if invariant is None:
+    return jax.tree_util.tree_map(merge, out)
+  return jax.tree_util.tree_map(lambda inv, o: o if inv else jax.tree_util.tree_map(merge, o),
+                                invariant, out, is_leaf=lambda v: isinstance(v, bool))
+
+
+def _stacked_calls(module, variables, xs, *, train: bool, rngs=None, data_shards: int = 1):
   """Runs ``module`` on K separate batches ``xs [K, B, ...]`` as K separate calls.
 
-  ``jax.vmap`` over the call axis keeps one copy of the network in the XLA
-  program (instead of K) while every call still normalises with its *own*
-  batch statistics, exactly as K successive PyTorch calls (docs/conventions.md §6).
-  The running statistics are then updated once per call, in order:
-  ``r_k = (1 − m)·r_{k−1} + m·s_k``. Each call is given zero running statistics,
-  so the update it returns is exactly the ``m·s_k`` term of that recursion.
+  Through ``map_calls``: one copy of the network in the program, every call
+  normalising with its *own* batch statistics, exactly as K successive PyTorch
+  calls (docs/conventions.md §6). The running statistics are then updated once
+  per call, in order: ``r_k = (1 − m)·r_{k−1} + m·s_k``. Each call is given
+  zero running statistics, so the update it returns is exactly the ``m·s_k``
+  term of that recursion.
 
   Args:
     rngs: optional ``[K]`` keys, one ``"dropout"`` stream per call (drop path).
+    data_shards: devices the batch axis is split over (``map_calls``).
 
   Returns:
     (outputs with a leading K axis, new batch_stats or None when not training).
   """
   params = variables["params"]
   stats = variables.get("batch_stats")  # None for networks without BatchNorm
-  if rngs is None:
-    rngs = jnp.zeros((xs.shape[0],), jnp.uint32)  # unused placeholder
-    with_rng = lambda key: {}
-  else:
-    with_rng = lambda key: {"rngs": {"dropout": key}}
+  with_rng = lambda *key: {"rngs": {"dropout": key[0]}} if key else {}
   if stats is None or not train:
-    return jax.vmap(lambda x, key: module.apply(variables, x, train=train, **with_rng(key)))(
-        xs, rngs), stats
+    return map_calls(lambda x, *key: module.apply(variables, x, train=train, **with_rng(*key)),
+                     xs, data_shards=data_shards, keys=rngs), stats
   zeros = jax.tree_util.tree_map(jnp.zeros_like, stats)
 
-  def one(x, key):
+  def one(x, *key):
     out, upd = module.apply({"params": params, "batch_stats": zeros}, x, train=True,
-                            mutable=["batch_stats"], **with_rng(key))
+                            mutable=["batch_stats"], **with_rng(*key))
     return out, upd["batch_stats"]
 
-  outs, terms = jax.vmap(one)(xs, rngs)
+  outs, terms = map_calls(one, xs, data_shards=data_shards, keys=rngs, invariant=(False, True))
   new = stats
   for k in range(xs.shape[0]):
     new = jax.tree_util.tree_map(lambda r, t: (1.0 - BN_MOMENTUM) * r + t[k], new, terms)
@@ -207,7 +267,7 @@ def _intrinsics(batch: Batch) -> Tuple[Array, Array]:
 
 
 def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds: Array, *,
-                     train: bool):
+                     train: bool, data_shards: int = 1):
   """Pose calls on the pairs (firsts[i], seconds[i]), the earlier frame first.
 
   Even calls are backward pairs (inverted: T_target→earlier), odd calls forward
@@ -218,8 +278,9 @@ def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds
   """
   feats, stats = _stacked_calls(
       nets.pose_encoder, {"params": params["pose_encoder"], "batch_stats": batch_stats["pose_encoder"]},
-      jnp.concatenate([firsts, seconds], -1), train=train)
-  axisangle, translation = jax.vmap(lambda f: nets.pose.apply({"params": params["pose"]}, f))(feats)
+      jnp.concatenate([firsts, seconds], -1), train=train, data_shards=data_shards)
+  axisangle, translation = map_calls(lambda f: nets.pose.apply({"params": params["pose"]}, f), feats,
+                                     data_shards=data_shards)
   t_fwd = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], False)
   t_inv = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], True)
   return t_inv[0::2], t_fwd[1::2], stats
@@ -236,11 +297,11 @@ def _base_term(disp, depth, target, src_prev, src_next, pose_prev, pose_next, ma
 def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
                    nets: Networks, lamda: float = 0.2, use_affine: bool = True,
-                   smoothness_weight: float = 1e-3, train: bool = True):
+                   smoothness_weight: float = 1e-3, train: bool = True, data_shards: int = 1):
   """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
 
   Repeated network calls are stacked on a leading "call" axis and vmapped (see
-  ``_stacked_calls``): the VFI's 3 calls, the pose network's 6, the encoder's 8,
+  ``map_calls`` and ``_stacked_calls``): the VFI's 3 calls, the pose network's 6, the encoder's 8,
   the decoders' 6 + 3, the fusion's 3 and the 9 photometric losses each compile
   once. The result equals the reference's sequential calls, in its call order
   for the BatchNorm running statistics (tests assemble it call by call).
@@ -258,6 +319,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     use_affine: include the affine branch (on in every official config).
     smoothness_weight: weight of the edge-aware smoothness (1e-3).
     train: BatchNorm on batch statistics (updating the running ones).
+    data_shards: the number of devices the batch axis is sharded over; the
+      networks then run data-parallel (``map_calls``).
 
   Returns:
     ``(loss, (new_batch_stats, terms, outputs))``: the scalar loss; updated
@@ -275,8 +338,9 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 
   # 1. The frozen interpolator, 3 calls: (c−1, c0) -> n_t at t−½, (c0, c1) -> p_t at
   #    t+½, (c−1, c1) -> flows and mask of t (the reference's onlyFlow call).
-  vfi = jax.lax.stop_gradient(jax.vmap(lambda x0, x1: nets.vfi.apply(vfi_variables, x0, x1, embt))(
-      stack(c_m1, c_0, c_m1), stack(c_0, c_1, c_1)))
+  vfi = jax.lax.stop_gradient(map_calls(
+      lambda x0, x1: nets.vfi.apply(vfi_variables, x0, x1, embt[:x0.shape[0]]),
+      stack(c_m1, c_0, c_m1), stack(c_0, c_1, c_1), data_shards=data_shards))
   n_t, p_t = vfi["pred"][0], vfi["pred"][1]
   by_target = [2, 0, 1]  # VFI call of each target in TARGETS order
 
@@ -285,7 +349,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   seconds = stack(a_0, a_1, n_t, c_1, p_t, c_1)
   # t_prev: T_t→−1 and t_next: T_t→+1 for t = 0, nt, pt.
   t_prev, t_next, pose_stats = _pose_transforms(nets, params, batch_stats, firsts, seconds,
-                                                train=train)
+                                                train=train, data_shards=data_shards)
 
   # 3. The shared encoder, 8 calls in the reference's order.
   enc_inputs = [a_0, n_t, p_t, a_m1, a_1]
@@ -298,21 +362,23 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
               if train and nets.backbone.uses_dropout_rng else None)
   feats, enc_stats = _stacked_calls(
       nets.encoder, {"params": params["encoder"], "batch_stats": batch_stats["encoder"]},
-      jnp.stack(enc_inputs), train=train, rngs=enc_rngs)
+      jnp.stack(enc_inputs), train=train, rngs=enc_rngs, data_shards=data_shards)
 
   # 4. Single-frame (and affine-view) disparities from the one depth decoder.
   sf_calls = [0, 1, 2] + ([5, 6, 7] if use_affine else [])
-  disp_sf = jax.vmap(lambda f: nets.depth.apply({"params": params["depth"]}, f))(_take(feats, sf_calls))
+  disp_sf = map_calls(lambda f: nets.depth.apply({"params": params["depth"]}, f),
+                      _take(feats, sf_calls), data_shards=data_shards)
   disp_sf = disp_sf.astype(jnp.float32)  # losses in float32 also with bfloat16 compute
 
   # 5. Multi-frame: neighbour features aligned by the VFI flows and fused.
   #    t: (−1, 0, +1); nt: (−1, nt, 0); pt: (0, pt, +1).
-  fused = jax.vmap(lambda fp, fc, fn, flp, fln, m: nets.fusion_module.apply(
-      {"params": params["fusion_module"]}, fp, fc, fn, flp, fln, m))(
-          _take(feats, [3, 3, 0]), _take(feats, [0, 1, 2]), _take(feats, [4, 0, 4]),
-          vfi["flow0"][jnp.array(by_target)], vfi["flow1"][jnp.array(by_target)],
-          vfi["mask"][jnp.array(by_target)])
-  disp_mf = jax.vmap(lambda f: nets.depth_mf.apply({"params": params["depth_mf"]}, f))(fused)
+  fused = map_calls(lambda fp, fc, fn, flp, fln, m: nets.fusion_module.apply(
+      {"params": params["fusion_module"]}, fp, fc, fn, flp, fln, m),
+      _take(feats, [3, 3, 0]), _take(feats, [0, 1, 2]), _take(feats, [4, 0, 4]),
+      vfi["flow0"][jnp.array(by_target)], vfi["flow1"][jnp.array(by_target)],
+      vfi["mask"][jnp.array(by_target)], data_shards=data_shards)
+  disp_mf = map_calls(lambda f: nets.depth_mf.apply({"params": params["depth_mf"]}, f), fused,
+                      data_shards=data_shards)
   disp_mf = disp_mf.astype(jnp.float32)
   depth_sf = geometry.disp_to_depth(disp_sf)[1]
   depth_mf = geometry.disp_to_depth(disp_mf)[1]
@@ -373,7 +439,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                      vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
                      nets: Networks, smoothness_weight: float = 1e-3, train: bool = True,
-                     **unused):
+                     data_shards: int = 1, **unused):
   """The monodepth2 objective on target t alone: ``base/sf_0`` of ``compute_losses``.
 
   Not part of the official recipe. Networks trained from scratch (the official
@@ -399,12 +465,12 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   k, inv_k = _intrinsics(batch)
   t_prev, t_next, pose_stats = _pose_transforms(
       nets, params, batch_stats, jnp.stack([a[:, 0], a[:, 1]]), jnp.stack([a[:, 1], a[:, 2]]),
-      train=train)
+      train=train, data_shards=data_shards)
   enc_rngs = (jax.random.split(jax.random.fold_in(rng, DROPOUT_STREAM), 1)
               if train and nets.backbone.uses_dropout_rng else None)
   feats, enc_stats = _stacked_calls(
       nets.encoder, {"params": params["encoder"], "batch_stats": batch_stats["encoder"]},
-      a[None, :, 1], train=train, rngs=enc_rngs)
+      a[None, :, 1], train=train, rngs=enc_rngs, data_shards=data_shards)
   disp = nets.depth.apply({"params": params["depth"]}, _take(feats, 0)).astype(jnp.float32)
   depth = geometry.disp_to_depth(disp)[1]
   loss, parts = _base_term(disp, depth, c[:, 1], c[:, 0], c[:, 2], t_prev[0], t_next[0], None,

@@ -113,7 +113,8 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
                clip_norm: float = 5.0, encoder_double_update: bool = True, lamda: float = 0.2,
                use_affine: bool = True, objective: str = "mono_vifi",
                smoothness_weight: float = 1e-3,
-               lr_scales: Optional[Mapping[str, float]] = None) -> Tuple[TrainState, Dict[str, Array]]:
+               lr_scales: Optional[Mapping[str, float]] = None,
+               data_shards: int = 1) -> Tuple[TrainState, Dict[str, Array]]:
   """One optimiser step. Pure; bind the keyword arguments and ``jax.jit`` it.
 
   ``objective`` is one of ``mono_vifi.OBJECTIVES``: ``"mono_vifi"`` (the
@@ -123,7 +124,9 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   objective has one encoder, as monodepth2. ``lr_scales`` maps the name of a
   non-encoder network (``"depth"``, ``"pose"``, ...) to a multiplier of its
   AdamW update, weight decay included, i.e. of its learning rate (the demo's
-  warm-up uses it for the depth decoder; not official).
+  warm-up uses it for the depth decoder; not official). ``data_shards`` is the
+  number of devices the batch is sharded over (``jit_train_step`` sets it from
+  its mesh): the networks then run data-parallel (``mono_vifi.map_calls``).
 
   Returns:
     ``(new_state, metrics)`` with every loss term by name, ``grad_norm`` (the
@@ -139,7 +142,8 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   def loss_fn(params):
     loss, (new_stats, terms, _) = compute(
         params, state.batch_stats, state.vfi, batch, rng, nets=nets, lamda=lamda,
-        use_affine=use_affine, smoothness_weight=smoothness_weight, train=True)
+        use_affine=use_affine, smoothness_weight=smoothness_weight, train=True,
+        data_shards=data_shards)
     return loss, (new_stats, terms)
 
   grads, (new_stats, terms) = jax.grad(loss_fn, has_aux=True)(state.params)
@@ -244,11 +248,14 @@ def jit_train_step(mesh: Optional[jax.sharding.Mesh] = None, **kwargs):
 
   With a mesh, the batch is sharded along its first axis over the mesh's
   ``"data"`` axis and the state is replicated; the state is donated. BatchNorm
-  statistics are then those of the global batch (SyncBatchNorm semantics).
+  statistics are then those of the global batch (SyncBatchNorm semantics), and
+  every device runs the networks on its own part of the batch only
+  (``data_shards``, ``mono_vifi.map_calls``).
   """
-  fn = functools.partial(train_step, **kwargs)
   if mesh is None:
-    return xla_options.jit(fn, donate_argnums=(0,))
+    return xla_options.jit(functools.partial(train_step, **kwargs), donate_argnums=(0,))
+  kwargs.setdefault("data_shards", mesh.shape["data"])
+  fn = functools.partial(train_step, **kwargs)
   replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
   return xla_options.jit(fn, in_shardings=(replicated, sharded),

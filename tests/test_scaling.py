@@ -41,9 +41,15 @@ def test_weak_scaling_over_two_host_devices(tmp_path):
   assert [(p["devices"], p["global_batch"]) for p in points] == [(1, 2), (2, 4)]
   assert points[0]["efficiency"] == 1.0 and points[1]["efficiency"] > 0
   assert points[0]["collective_bytes_per_step"] == {}
-  # Two devices communicate (at least BatchNorm's sums are all-reduced). What they move is
-  # not yet a data-parallel step's gradient all-reduce: docs/scaling.md.
-  assert points[1]["collective_bytes_per_step"]["all-reduce"] > 0
+  # Data-parallel: the two devices all-reduce the gradients and BatchNorm's statistics, and
+  # gather no activations (mono_vifi.map_calls; docs/scaling.md).
+  moved = points[1]["collective_bytes_per_step"]
+  assert set(moved) == {"all-reduce"}, moved
+  grads = points[1]["gradient_bytes"]
+  assert grads > 10 ** 7 and grads <= moved["all-reduce"] <= 1.05 * grads, (moved, grads)
+  # Each device holds its own half of the activations: the one-device program's buffers.
+  temp = [p["program_bytes_per_device"]["temp"] for p in points]
+  assert temp[1] <= 1.1 * temp[0], temp
   assert os.path.getsize(tmp_path / "scaling.png") > 0
 
 

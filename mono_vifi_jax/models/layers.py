@@ -197,6 +197,25 @@ def subpixel_transpose_conv(x: Array, kernel: Array) -> Array:
   return y.reshape(n, 2 * h, 2 * w, o)
 
 
+_SYNC_AXIS = contextvars.ContextVar("mono_vifi_batch_norm_axis", default=None)
+
+
+@contextlib.contextmanager
+def batch_norm_over(axis_name: str):
+  """BatchNorm statistics inside take the mean over the mapped axis ``axis_name`` too.
+
+  For a batch split into shards along a ``jax.vmap`` (or ``shard_map``) axis
+  named ``axis_name``: every shard normalises with the statistics of the whole
+  batch, ``pmean`` of the per-shard means (the shards are equally sized), as
+  one call on the unsplit batch would (SyncBatchNorm). Trace-time only.
+  """
+  token = _SYNC_AXIS.set(axis_name)
+  try:
+    yield
+  finally:
+    _SYNC_AXIS.reset(token)
+
+
 class BatchNorm(nn.Module):
   """``torch.nn.BatchNorm2d`` over the channel (last) axis.
 
@@ -204,8 +223,9 @@ class BatchNorm(nn.Module):
   variance and updates ``running = (1 − momentum)·running + momentum·batch`` where
   the variance fed to the update is the *unbiased* one (×n/(n−1)), as PyTorch
   does and Flax's ``nn.BatchNorm`` does not. Under ``jax.jit`` with a batch
-  sharded over devices the statistics are those of the global batch
-  (SyncBatchNorm semantics). Statistics are computed in float32.
+  sharded over devices, or inside ``batch_norm_over(axis)``, the statistics are
+  those of the global batch (SyncBatchNorm semantics). Statistics are computed
+  in float32.
   """
   use_running_average: Optional[bool] = None
   momentum: float = 0.1
@@ -225,10 +245,12 @@ class BatchNorm(nn.Module):
       mean, var = ra_mean.value, ra_var.value
     else:
       axes = tuple(range(x.ndim - 1))
-      mean = jnp.mean(xf, axes)
-      var = jnp.mean(jnp.square(xf - mean), axes)
+      sync = _SYNC_AXIS.get()
+      over = (lambda v: lax.pmean(v, sync)) if sync else (lambda v: v)
+      mean = over(jnp.mean(xf, axes))
+      var = over(jnp.mean(jnp.square(xf - mean), axes))
       if not self.is_initializing():
-        n = xf.size // c
+        n = xf.size // c * (lax.psum(1, sync) if sync else 1)
         unbiased = var * (n / max(n - 1, 1))
         ra_mean.value = (1 - self.momentum) * ra_mean.value + self.momentum * mean
         ra_var.value = (1 - self.momentum) * ra_var.value + self.momentum * unbiased
