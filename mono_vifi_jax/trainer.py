@@ -10,9 +10,10 @@ function of (seed, step), so restarting in the same workdir continues as if
 never interrupted.
 """
 
+import collections
 import os
 import time
-from typing import Any, Dict, Tuple
+from typing import Any, Deque, Dict, Iterator, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -48,6 +49,24 @@ def _global_batch(local: Dict[str, np.ndarray], sharding) -> Dict[str, jax.Array
   """Host-local numpy batch -> global arrays sharded along the batch axis."""
   return {k: jax.make_array_from_process_local_data(sharding, np.asarray(local[k]))
           for k in mono_vifi.BATCH_KEYS if k in local}
+
+
+def on_devices(batches: Iterator[Dict[str, np.ndarray]], sharding,
+               ahead: int = 1) -> Iterator[Dict[str, jax.Array]]:
+  """Host batches -> global device batches, ``ahead`` copies in flight (double buffering).
+
+  Each batch's host-to-device copy is started ``ahead`` batches before it is
+  handed out, so with asynchronous dispatch the copy of the next batch
+  overlaps the step running on the current one, also when the loop waits for
+  a step's metrics. The batches and their order are unchanged.
+  """
+  queue: Deque[Dict[str, jax.Array]] = collections.deque()
+  for local in batches:
+    queue.append(_global_batch(local, sharding))
+    if len(queue) > ahead:
+      yield queue.popleft()
+  while queue:
+    yield queue.popleft()
 
 
 # ---------------------------------------------------------------------------
@@ -187,8 +206,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   metrics = None
   compiled = {}
   try:
-    for step, local in zip(range(start, total_steps), pipe.iterate(start, total_steps - start)):
-      batch = _global_batch(local, batch_sharding)
+    batches = on_devices(pipe.iterate(start, total_steps - start), batch_sharding)
+    for step, batch in zip(range(start, total_steps), batches):
       objective = objective_of(step)
       if step == warmup > 0 and config.get("warmup_init_multi_from_single", False):
         state = ts.replicate(jax.device_get(

@@ -202,3 +202,22 @@ def test_global_batch_keeps_every_key_the_objective_reads():
   out = trainer._global_batch(local, sharding)  # pylint: disable=protected-access
   assert set(out) == set(local) - {"_mask"}
   np.testing.assert_array_equal(np.asarray(out["inv_K"]), local["inv_K"])
+
+
+def test_device_batches_are_copied_one_ahead_in_order():
+  """on_devices hands out every batch in order, with the next one's copy already started."""
+  from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
+  sharding = jax.sharding.NamedSharding(ts.make_data_mesh(), jax.sharding.PartitionSpec("data"))
+  pulled = []
+
+  def host_batches():
+    for i in range(4):
+      pulled.append(i)
+      yield {"K": np.full((2, 3, 3), i, np.float32)}
+
+  out = trainer.on_devices(host_batches(), sharding)
+  first = next(out)
+  assert pulled == [0, 1]  # batch 1 is on its way while batch 0 is used
+  assert isinstance(first["K"], jax.Array) and float(first["K"][0, 0, 0]) == 0
+  rest = [float(b["K"][0, 0, 0]) for b in out]
+  assert rest == [1, 2, 3] and pulled == [0, 1, 2, 3]
