@@ -120,3 +120,33 @@ def base_config() -> ml_collections.ConfigDict:
   c.num_workers = 0
   c.dtype = "float32"
   return c
+
+
+def from_scratch(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """The from-scratch recipe of the built-in demo, applied to ``c`` (in place; returned).
+
+  For networks that start from random weights instead of ImageNet's (none of it
+  is official; docs/demo.md says why each part is there): a small IFRNet
+  pre-trained first on the run's own frames as the teacher (150 steps), 400
+  warm-up steps on the monocular objective at lr 1e-3 with the depth decoder at
+  a tenth of it, the pose decoder started as forward motion, then the
+  multi-frame model started as the single-frame one and 100 steps of the full
+  objective at the official lr 1e-4. Data, size and batch stay ``c``'s.
+  """
+  c.vfi_size = "small"
+  c.eval_vfi_size = "small"
+  c.pretrain_vfi = True  # train the teacher first when vfi_weights is empty
+  c.pretrain_vfi_steps = 150  # it does not beat frame averaging in this budget (docs/demo.md)
+  c.warmup_monocular_steps = 400
+  c.warmup_lr = 1e-3
+  c.warmup_depth_lr_scale = 0.1  # the unnormalised decoder at 1e-4 (the sigmoid saturates)
+  c.warmup_init_multi_from_single = True
+  c.init_pose_translation = (0.0, 0.0, -0.02)  # forward motion (3 of 4 seeds failed without)
+  c.total_steps = 500
+  c.num_epochs = 1
+  c.decay_epochs = (1000,)
+  c.lr = 1e-4
+  c.log_every = 10
+  c.checkpoint_every = 250
+  c.eval_every_epochs = 100  # evaluate once, at the end (time)
+  return c

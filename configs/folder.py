@@ -1,21 +1,36 @@
 """Your own video: a frame store built from ``<root>/<sequence>/image/*.png`` folders.
 
-  python experiments/build_dataset.py folder --raw_dir /my/videos --data_dir /my/stores
-  python experiments/train.py --config configs/folder.py \
-      --config.dataset.store_dir=<printed store dir> --config.vfi_weights=... --workdir runs/mine
+  python experiments/build_dataset.py folder --raw_dir /my/videos --data_dir /my/stores \
+      --split train=seq1,seq2 --split test=seq3
+  python experiments/train.py --config configs/folder.py:scratch \
+      --config.dataset.store_dir=<printed store dir> --workdir runs/mine
 
-Defaults follow the KITTI MR recipe at 640×192; change ``height``/``width``
-to your footage's aspect (multiples of 32).
+``configs/folder.py`` is the KITTI MR recipe at 640×192 (ImageNet-initialised
+encoders, a teacher given by ``--config.vfi_weights``). ``configs/folder.py:scratch``
+is the built-in demo's from-scratch recipe (``common.from_scratch``): it
+pre-trains its own teacher on the store's train split, warms up and trains, at
+64×192 with batch 2 for a CPU. Change ``height``/``width`` to your footage's
+aspect (multiples of 32); the teacher's crops follow. The test split, when the
+store has one with depth, is scored at the end.
 """
 
 from configs import common
 
+VARIANTS = ("", "scratch")
+
 
 def get_config(arg=None):
-  del arg
+  variant = arg or ""
+  if variant not in VARIANTS:
+    raise ValueError(f"unknown folder config {variant!r}; choose configs/folder.py or "
+                     "configs/folder.py:scratch")
   c = common.base_config()
-  c.name = "folder"
+  c.name = "folder" if not variant else f"folder_{variant}"
   c.dataset.name = "folder"
+  if variant == "scratch":
+    c.height, c.width = 64, 192
+    c.batch_size = 2
+    return common.from_scratch(c)
   c.height, c.width = 192, 640
   c.batch_size = 8
   c.num_epochs = 20

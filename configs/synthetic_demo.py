@@ -13,7 +13,7 @@ steps on the monocular objective alone at lr 1e-3 (the depth decoder at 1e-4),
 with the pose decoder started as a constant forward motion
 (``init_pose_translation``), then — with the multi-frame
 model started as a copy of the single-frame one — 100 steps of the full
-Mono-ViFI objective at the official lr 1e-4 (README, "The built-in demo").
+Mono-ViFI objective at the official lr 1e-4 (``common.from_scratch``; docs/demo.md).
 """
 
 from configs import common
@@ -27,21 +27,6 @@ def get_config(arg=None):
   c.dataset.synthetic_config = "small"
   c.height, c.width = 64, 192
   c.batch_size = 2
-  c.vfi_size = "small"
-  c.eval_vfi_size = "small"
-  c.pretrain_vfi = True  # train the teacher first when vfi_weights is empty
-  c.pretrain_vfi_steps = 150  # it does not beat frame averaging in this budget (README)
-  c.warmup_monocular_steps = 400
-  c.warmup_lr = 1e-3
-  c.warmup_depth_lr_scale = 0.1  # the unnormalised decoder at 1e-4 (README: the sigmoid saturates)
-  c.warmup_init_multi_from_single = True
-  c.init_pose_translation = (0.0, 0.0, -0.02)  # start from forward motion (README: 3 of 4 seeds failed without)
-  c.total_steps = 500
-  c.num_epochs = 1
-  c.decay_epochs = (1000,)
-  c.lr = 1e-4
-  c.log_every = 10
-  c.checkpoint_every = 250
-  c.eval_every_epochs = 100  # evaluate once, at the end (time)
+  common.from_scratch(c)
   c.num_workers = 2
   return c

@@ -13,7 +13,7 @@ Datasets (``--dataset``, several allowed) and where their frames come from:
 * ``kitti_eigen``, ``kitti_benchmark``, ``cityscapes``, ``make3d``, ``folder``: a
   frame store built by ``mono_vifi_jax.data.{kitti,cityscapes,make3d,folder}``
   (``--data_dir NAME=STORE_DIR``, or plain paths in dataset order), split
-  ``eigen`` / ``eigen_benchmark`` / ``test`` / ``test`` / the store's only split
+  ``eigen`` / ``eigen_benchmark`` / ``test`` / ``test`` / ``test`` or the only split
   unless ``--split NAME=SPLIT``. Frames are resized to the network size with PIL
   LANCZOS, as the official loaders. ``--gt_file NAME=gt_depths.npz`` replaces
   the store's GT (one map per sample, in order).
@@ -127,11 +127,15 @@ def synthetic_from_tfds(path: str, split: str = "test") -> Tuple[int, Iterator[S
   return len(source), gen()
 
 
-def _only_split(store_dir: str) -> str:
-  import tensorflow_datasets as tfds
-  splits = sorted(tfds.builder_from_directory(os.fspath(store_dir)).info.splits)
+def _default_split(store_dir: str) -> str:
+  """A store's ``test`` split, or its only split."""
+  from mono_vifi_jax.data import pipeline
+  splits = pipeline.store_splits(store_dir)
+  if "test" in splits:
+    return "test"
   if len(splits) != 1:
-    raise DataError(store_dir, f"the store has splits {splits}", "Pick one with --split NAME=SPLIT")
+    raise DataError(store_dir, f"the store has splits {splits} and none is 'test'",
+                    "Pick one with --split NAME=SPLIT")
   return splits[0]
 
 
@@ -141,7 +145,7 @@ def open_store(store_dir: str, split_name: Optional[str], gt_file: Optional[str]
   if not (pathlib.Path(store_dir) / "dataset_info.json").is_file():
     raise DataError(store_dir, "not a frame store (no dataset_info.json)",
                     "Pass the directory that build_kitti/build_cityscapes/... returned")
-  split_name = split_name or _only_split(store_dir)
+  split_name = split_name or _default_split(store_dir)
   split = pipeline.open_split(store_dir, split_name)
   gts = kitti.load_gt_depths(gt_file) if gt_file else None
   if gts is not None and len(gts) != len(split):

@@ -177,6 +177,26 @@ class TestSetEvaluator:
     return {"single": self.score(out["disp"]), "multi": self.score(out["disp_mf"])}
 
 
+def test_set_evaluator(config, workdir: str) -> Optional[TestSetEvaluator]:
+  """The end-of-run evaluator: the synthetic world's test split, or a folder store's
+  test split when it has one with depth (None, said in one line, when it has not).
+  KITTI and Cityscapes are scored by ``experiments/evaluate.py`` with their protocols."""
+  name = config.dataset.name
+  if name == "folder":
+    store, split = config.dataset.store_dir, config.dataset.test_split
+    if split not in data_pipeline.store_splits(store):
+      print(f"{store}: no {split!r} split, so the run ends without an evaluation (build the store "
+            f"with --split train=SEQ,... --split {split}=SEQ,... to hold sequences out)", flush=True)
+      return None
+    if data_pipeline.open_split(store, split).depth_shape is None:
+      print(f"{store}: the {split!r} split has no depth, so the run ends without an evaluation",
+            flush=True)
+      return None
+  elif name != "synthetic":
+    return None
+  return TestSetEvaluator(config, workdir)
+
+
 def eval_variables(variables: Mapping[str, Any], config, train_vfi=None) -> Dict[str, Any]:
   """The networks evaluation needs, with the evaluation teacher.
 
@@ -256,9 +276,7 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
     print(f"trained weights: {os.path.join(workdir, WEIGHTS_DIR)}", flush=True)
     return done
   config = ensure_teacher(config, workdir, vfi_base)
-  evaluator = None
-  if config.dataset.name in ("synthetic", "folder"):
-    evaluator = TestSetEvaluator(config, workdir)
+  evaluator = test_set_evaluator(config, workdir)
 
   def evaluate_fn(state, nets, step):
     del nets, step
@@ -274,7 +292,9 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
     return {}
 
   # Final table: the trained model next to the two baselines.
-  print("\nevaluating on the held-out test split ...", flush=True)
+  print(f"\nevaluating on the held-out {config.dataset.test_split!r} split: its "
+        f"{len(evaluator.gts)} interior frames (a frame is scored when it has a previous and a "
+        "next one, which the multi-frame model needs) ...", flush=True)
   trained_eval = eval_variables(variables_from_state(state), config, state.vfi)
   disps = evaluator.disparities(trained_eval)
   results = {"single-frame (trained)": evaluator.score(disps["disp"]),

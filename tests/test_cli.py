@@ -125,8 +125,7 @@ def test_a_folder_store_gets_a_teacher(tmp_path):
     Image.fromarray(rng.integers(0, 256, (24, 40, 3), dtype=np.uint8)).save(videos / f"{i:03d}.png")
   np.savetxt(tmp_path / "videos" / "seq" / "intrinsics.txt", [[20, 0, 20], [0, 24, 12], [0, 0, 1]])
   store = folder.build_folder(tmp_path / "videos", tmp_path / "stores")
-  c = folder_config.get_config()
-  c.pretrain_vfi = True
+  c = folder_config.get_config("scratch")
   c.height, c.width = 64, 96
   with pytest.raises(ValueError, match=r"needs --config\.dataset\.store_dir="):
     run.teacher_config(c, str(tmp_path / "run"), VFI_BASE)
@@ -138,3 +137,5 @@ def test_a_folder_store_gets_a_teacher(tmp_path):
   assert vfi_config.eval_split == ""
   train, evaluation = vfi_training.open_splits(vfi_config, str(tmp_path / "run" / "vfi"))
   assert len(train) == 2 and evaluation is None
+  # No test split: the depth run will end without an evaluation, and says why.
+  assert run.test_set_evaluator(c, str(tmp_path / "run")) is None

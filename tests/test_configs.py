@@ -51,3 +51,15 @@ def test_other_configs_load(module):
 def test_vfi_configs_load(variant):
   c = vfi.get_config(variant)
   assert c.vfi_size in ("large", "small")
+
+
+def test_folder_scratch_is_the_demo_recipe_on_a_folder_store():
+  """configs/folder.py:scratch differs from the built-in demo only in its data and name."""
+  from configs import folder, synthetic_demo  # pylint: disable=import-outside-toplevel
+  scratch, demo = folder.get_config("scratch").to_dict(), synthetic_demo.get_config().to_dict()
+  differ = {k for k in demo if scratch[k] != demo[k]}
+  assert differ == {"name", "dataset", "num_workers"}, differ
+  assert scratch["dataset"]["name"] == "folder" and scratch["pretrain_vfi"]
+  assert folder.get_config().to_dict()["warmup_monocular_steps"] == 0  # the plain one is official
+  with pytest.raises(ValueError, match="unknown folder config 'scratchy'"):
+    folder.get_config("scratchy")

@@ -485,3 +485,25 @@ def test_plot_curves_and_ply(tmp_path):
   # Pixel (row 1, column 0) at depth 4: x = (0 − 1)·4/2, y = (1 − 0.5)·4/2.
   np.testing.assert_allclose([cloud["x"][2], cloud["y"][2], cloud["z"][2]], [-2.0, 1.0, 4.0])
   assert set(cloud["red"]) == {128}
+
+
+def test_a_store_is_scored_on_its_test_split_by_default(tmp_path):
+  from PIL import Image  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import folder  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data.errors import DataError  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(0)
+  for seq in ("a", "b", "c"):
+    (tmp_path / "videos" / seq / "image").mkdir(parents=True)
+    for i in range(3):
+      Image.fromarray(rng.integers(0, 256, (16, 24, 3), dtype=np.uint8)).save(
+          tmp_path / "videos" / seq / "image" / f"{i}.png")
+    np.savetxt(tmp_path / "videos" / seq / "intrinsics.txt", [[20, 0, 12], [0, 20, 8], [0, 0, 1]])
+  two = folder.build_folder(tmp_path / "videos", tmp_path / "two",
+                            splits={"train": ["a", "b"], "test": ["c"]})
+  assert evaluate_script._default_split(two) == "test"  # pylint: disable=protected-access
+  one = folder.build_folder(tmp_path / "videos", tmp_path / "one")
+  assert evaluate_script._default_split(one) == "train"  # pylint: disable=protected-access
+  other = folder.build_folder(tmp_path / "videos", tmp_path / "other",
+                              splits={"train": ["a"], "val": ["b"]})
+  with pytest.raises(DataError, match="none is 'test'"):
+    evaluate_script._default_split(other)  # pylint: disable=protected-access
