@@ -225,9 +225,12 @@ def _stencil_axis(x: Array, axis: int, out_size: int, stencil) -> Array:
   """``linear_stencil``'s strided-slice form along ``axis``."""
   f, s, phases = stencil
   n = out_size // f
-  pad = [(0, 0)] * x.ndim
-  pad[axis] = (1, 1)
-  xp = jnp.pad(x, pad, mode="edge")  # xp[k + 1] = x[clip(k)]
+  # xp[k + 1] = x[clip(k)]: the edge pad, written as the concatenation it is (ONNX
+  # converters mis-shape ``jnp.pad``'s edge mode, whose lowering concatenates empty
+  # pieces along the unpadded axes).
+  last = x.shape[axis] - 1
+  xp = jnp.concatenate([jax.lax.slice_in_dim(x, 0, 1, axis=axis), x,
+                        jax.lax.slice_in_dim(x, last, last + 1, axis=axis)], axis=axis)
   shape = [1] * x.ndim
   shape[axis] = n
   outs = []

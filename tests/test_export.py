@@ -40,12 +40,14 @@ def test_stablehlo_round_trip(predictor, model, tmp_path):
   assert export_lib.max_rel_error(got, want) <= 1e-5
 
 
-def test_onnx_single_frame_in_onnxruntime(predictor, tmp_path):
+@pytest.mark.parametrize("model", export_lib.MODELS)
+def test_onnx_in_onnxruntime(predictor, model, tmp_path):
+  """The single-frame model, and the multi-frame one (IFRNet, fusion, decoder), in onnxruntime."""
   pytest.importorskip("jax2onnx")
   pytest.importorskip("onnxruntime")
-  path = export_lib.export_onnx(predictor, "single", str(tmp_path / "single.onnx"))
-  x = np.random.default_rng(2).random((1, 1, H, W, 3), np.float32)
-  want = np.asarray(export_lib.model_function(predictor, "single")(x))
+  path = export_lib.export_onnx(predictor, model, str(tmp_path / f"{model}.onnx"))
+  x = np.random.default_rng(2).random((1, export_lib.frames_per_sample(model), H, W, 3), np.float32)
+  want = np.asarray(export_lib.model_function(predictor, model)(x))
   assert export_lib.max_rel_error(export_lib.run_onnx(path, x), want) <= 1e-4
 
 
