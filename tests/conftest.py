@@ -1,5 +1,6 @@
 """Shared test settings: small CPU compiles, deterministic numpy seeds."""
 
+import ctypes
 import gc
 import os
 import warnings
@@ -27,6 +28,13 @@ def rng():
   return np.random.default_rng(0)
 
 
+try:
+  _LIBC = ctypes.CDLL("libc.so.6")
+  _LIBC.malloc_trim  # pylint: disable=pointless-statement
+except (OSError, AttributeError):  # not glibc
+  _LIBC = None
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
   """Frees each module's compiled executables and traces when it ends.
@@ -43,3 +51,8 @@ def _release_compiled_programs():
     # and be reported against whichever test runs next.
     warnings.simplefilter("ignore", ResourceWarning)
     gc.collect()
+  # glibc keeps freed heap pages mapped: without a trim a worker stays at the peak of the
+  # largest compile it has seen (5.8 GB measured), with one it drops to what is still live
+  # (a train step's module: 2.7 GB -> 0.7 GB).
+  if _LIBC is not None:
+    _LIBC.malloc_trim(0)
