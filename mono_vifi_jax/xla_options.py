@@ -28,7 +28,10 @@ def compiler_options() -> Optional[Dict[str, str]]:
   if os.environ.get("MONO_VIFI_XLA_DEFAULTS", "1") == "0" or jax.default_backend() != "cpu":
     return None
   try:  # an option this jaxlib does not know is an error at compile time
-    jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS)(jnp.zeros((), jnp.float32))
+    # Lowered and compiled on its own, so that a first call made while another
+    # function is being traced probes the same (a nested jit may not take options).
+    jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).trace(
+        jax.ShapeDtypeStruct((), jnp.float32)).lower().compile()
   except Exception:  # pylint: disable=broad-except
     return None
   return dict(CPU_OPTIONS)

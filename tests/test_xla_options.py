@@ -43,3 +43,21 @@ def test_lowering_keeps_the_cpu_options(monkeypatch):
   finally:
     monkeypatch.undo()
     xla_options.compiler_options.cache_clear()
+
+def test_the_probe_gives_the_same_answer_under_a_trace():
+  """A process whose first use of the options is inside another function's trace gets them
+  too (a nested jit may not take compiler options, so the probe must not be one)."""
+  xla_options.compiler_options.cache_clear()
+  seen = []
+
+  def f(x):
+    seen.append(xla_options.compiler_options())
+    return x + 1.0
+
+  try:
+    jax.jit(f)(jnp.zeros(3))
+  finally:
+    xla_options.compiler_options.cache_clear()
+  assert seen == [xla_options.compiler_options()]
+  if jax.default_backend() == "cpu":
+    assert seen == [xla_options.CPU_OPTIONS]
