@@ -67,6 +67,7 @@ def main(argv):
     result["xla_program_bytes"] = benchmarking.program_memory(compiled)
     batch_size = _BATCH.value
     result.update(batch_size=batch_size, vfi_size=_VFI_SIZE.value if _MODE.value == "multi" else None)
+  result["xla_flops_per_call"] = benchmarking.program_flops(compiled)
   sec, times = benchmarking.time_calls(run, _STEPS.value)
   mem, mem_kind = benchmarking.peak_memory_bytes()
   result.update({

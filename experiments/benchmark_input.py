@@ -7,10 +7,17 @@ several worker counts. Nothing outside the temporary folder is touched.
 
 Run::
 
-  python experiments/benchmark_input.py --steps 8 --batch 8
+  python experiments/benchmark_input.py --steps 8 --batch 8 --output runs/input
+
+With ``--output`` it writes ``benchmark_input.json`` (samples/s per setting, and
+per worker: the per-core rate when each worker has a core) and
+``benchmark_input.png`` (samples/s against workers, with and without the
+affine views). docs/scaling.md turns the per-core rate into the cores a host
+needs to feed N devices.
 """
 
 import argparse
+import json
 import os
 import pathlib
 import tempfile
@@ -53,7 +60,9 @@ def main():
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--steps", type=int, default=8, help="timed batches per setting")
   parser.add_argument("--workers", type=str, default=f"1,{os.cpu_count()}")
+  parser.add_argument("--output", default="", help="directory for the JSON and the plot")
   args = parser.parse_args()
+  results = []
   nh, nw = (int(v) for v in args.native.split("x"))
 
   with tempfile.TemporaryDirectory() as tmp:
@@ -78,8 +87,42 @@ def main():
             next(it)
           dt = time.perf_counter() - start
           it.close()
+        rate = args.steps * args.batch / dt
+        results.append({"affine": use_affine, "workers": workers, "samples_per_sec": round(rate, 2),
+                         "samples_per_sec_per_worker": round(rate / workers, 2),
+                         "ms_per_batch": round(dt / args.steps * 1e3, 1)})
         print(f"affine={use_affine!s:5} workers={workers:2d}: "
-              f"{args.steps * args.batch / dt:6.1f} samples/s ({dt / args.steps * 1e3:.0f} ms/batch)")
+              f"{rate:6.1f} samples/s ({dt / args.steps * 1e3:.0f} ms/batch, "
+              f"{rate / workers:.1f} per worker)", flush=True)
+  if args.output:
+    write(args, results)
+
+
+def write(args, results):
+  """``benchmark_input.json`` and ``benchmark_input.png`` in ``args.output``."""
+  # pylint: disable=import-outside-toplevel
+  from matplotlib.backends.backend_agg import FigureCanvasAgg
+  from matplotlib.figure import Figure
+  os.makedirs(args.output, exist_ok=True)
+  report = {"height": args.height, "width": args.width, "native": args.native,
+            "batch": args.batch, "cpu_cores": os.cpu_count(), "results": results}
+  with open(os.path.join(args.output, "benchmark_input.json"), "w") as f:
+    json.dump(report, f, indent=2)
+  fig = Figure(figsize=(5, 3.6), dpi=100)
+  FigureCanvasAgg(fig)
+  ax = fig.add_subplot(1, 1, 1)
+  for use_affine in (True, False):
+    rows = [r for r in results if r["affine"] == use_affine]
+    ax.plot([r["workers"] for r in rows], [r["samples_per_sec"] for r in rows], "o-",
+            label="with affine views" if use_affine else "without affine views")
+  ax.set_xlabel(f"workers (this host: {os.cpu_count()} cores)")
+  ax.set_ylabel("samples/s")
+  ax.set_title(f"host input pipeline, {args.width}x{args.height}, batch {args.batch}")
+  ax.grid(True, alpha=0.3)
+  ax.legend()
+  fig.tight_layout()
+  fig.savefig(os.path.join(args.output, "benchmark_input.png"))
+  print(f"wrote {os.path.join(args.output, 'benchmark_input.json')} and benchmark_input.png")
 
 
 if __name__ == "__main__":

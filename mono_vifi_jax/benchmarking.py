@@ -34,6 +34,19 @@ def program_memory(compiled):
   return {k.replace("_size_in_bytes", ""): int(getattr(m, k)) for k in keys if hasattr(m, k)}
 
 
+def program_flops(compiled) -> float:
+  """The floating-point operations of one call of a compiled program, by XLA's cost
+  analysis (0.0 where the backend gives none). On the CPU a convolution counts
+  2·(multiply-adds), as on accelerators."""
+  try:
+    cost = compiled.cost_analysis()
+  except Exception:  # pylint: disable=broad-except
+    return 0.0
+  if isinstance(cost, (list, tuple)):  # one entry per partition in older jaxlibs
+    cost = cost[0] if cost else {}
+  return float((cost or {}).get("flops", 0.0))
+
+
 def compile_step(config, devices=None, batch_size=None):
   """The fused train step for ``config`` on a fixed random batch, compiled.
 

@@ -51,3 +51,13 @@ def test_inference_benchmarks_compile_and_run_at_a_small_size():
     assert compile_s > 0 and "convolution" in compiled.as_text()
     median, times = benchmarking.time_calls(run, steps=2)
     assert len(times) == 2 and median > 0 and np.all(np.isfinite(times))
+
+
+def test_program_flops_counts_a_convolution_as_xla_does():
+  """2 FLOPs per multiply-add: a VALID 3×3 conv, [2, 8, 10, 3] -> [2, 6, 8, 5]."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  conv = jax.jit(lambda x, k: jax.lax.conv_general_dilated(
+      x, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")))
+  compiled = conv.lower(jnp.zeros((2, 8, 10, 3)), jnp.zeros((3, 3, 3, 5))).compile()
+  assert benchmarking.program_flops(compiled) == 2 * (2 * 6 * 8 * 5) * (3 * 3 * 3)
