@@ -140,6 +140,32 @@ def test_sample_matches_documented_recipe(split, shared):
   assert any(f for _, f in seen)
 
 
+def test_sample_is_made_from_its_draws(split):
+  # train_sample = sample_from_draws(draw_sample(the sample's generator)); changing a draw
+  # changes just what it controls.
+  seed, epoch, t = 2, 0, 1
+  draws = pipeline.draw_sample(np.random.default_rng([seed, epoch, t]))
+  s = pipeline.train_sample(split, t, seed=seed, epoch=epoch, height=H, width=W)
+  _equal_batches(pipeline.collate([s]), pipeline.collate([
+      pipeline.sample_from_draws(split, t, draws, height=H, width=W)]))
+  jitter = augment.ColorJitterParams((3, 2, 1, 0), 1.1, 0.9, 1.2, 0.05)
+  mine = pipeline.SampleDraws(color_aug=True, flip=not draws.flip,
+                              affine_uniforms=np.array([0.5, 0.25, 0.75, 0.1]), jitters=[jitter] * 4)
+  m = pipeline.sample_from_draws(split, t, mine, height=H, width=W)
+  native = np.asarray(split.source[int(split.triplets[t][1])]["image"])
+  flipped = Image.fromarray(native[:, ::-1] if mine.flip else native)
+  want = augment.apply_color_jitter(flipped.resize((W, H), Image.LANCZOS), jitter)
+  np.testing.assert_array_equal(m["frames_aug"][1], np.asarray(want, np.float32) / 255)
+  ratio = 1.2 + 0.8 * 0.5
+  assert m["ratio"] == np.float32(ratio) and m["angle"] == np.float32(-5.0 + 10.0 * 0.1)
+  with pytest.raises(ValueError, match="3 ColorJitter draws for 4"):
+    pipeline.sample_from_draws(split, t, pipeline.SampleDraws(True, False, mine.affine_uniforms,
+                                                              [jitter] * 3), height=H, width=W)
+  no_affine = pipeline.sample_from_draws(split, t, pipeline.SampleDraws(False, False, None, ()),
+                                         height=H, width=W)
+  assert "Rc" not in no_affine and "frames_affine" not in no_affine
+
+
 def test_flip_then_resize(split):
   # A flipped sample's frames are the resize of the mirrored native frame.
   for t in range(len(split)):

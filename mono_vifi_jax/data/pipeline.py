@@ -76,7 +76,10 @@ from ``default_rng([seed, e, triplet index])`` in the reference's order:
 colour coin (p = 0.5), flip coin (p = 0.5), the four affine uniforms (ratio,
 w0, h0, angle), then one ColorJitter draw per augmented image (frames −1, 0, +1,
 then the affine centre frame; docs/conventions.md §4), or a single draw shared by all four
-with ``shared_color_jitter``. A pipeline started at ``start_step = k`` therefore
+with ``shared_color_jitter``. ``draw_sample`` makes these draws (a ``SampleDraws``) and
+``sample_from_draws`` applies them, so a sample can also be made from another
+loader's draws (``experiments/parity_data.py`` replays the official loaders'). A
+pipeline started at ``start_step = k`` therefore
 yields exactly the batches a running one yields from step k on. Samples are
 decoded and augmented by a thread pool (PIL, OpenCV and zlib release the GIL),
 ``prefetch`` batches ahead.
@@ -576,6 +579,46 @@ def _pad_depth(split: FrameSplit, depth: Optional[np.ndarray], t: int):
   return out, np.array([h, w], np.int32)
 
 
+@dataclasses.dataclass(frozen=True)
+class SampleDraws:
+  """Every random choice of one training sample (the reference's, in its order).
+
+  Attributes:
+    color_aug: the colour coin (the reference's ``random.random() > 0.5``).
+    flip: the flip coin.
+    affine_uniforms: ``[4]`` float64 U[0, 1) draws (ratio, w0, h0, angle) of
+      ``affine.affine_params_from_uniforms``, or None without the affine view.
+    jitters: one ``augment.ColorJitterParams`` per augmented image (frames −1,
+      0, +1, then the affine centre frame when there is one); empty when
+      ``color_aug`` is False.
+  """
+  color_aug: bool
+  flip: bool
+  affine_uniforms: Optional[np.ndarray]
+  jitters: Sequence[augment.ColorJitterParams]
+
+
+def draw_sample(rng: np.random.Generator, *, use_affine: bool = True,
+                shared_color_jitter: bool = False) -> SampleDraws:
+  """Draws one sample's ``SampleDraws`` from ``rng`` (colour coin, flip coin, affine, jitters).
+
+  Args:
+    rng: the sample's generator.
+    use_affine: draw the four affine uniforms.
+    shared_color_jitter: one ColorJitter draw for all images of the sample
+      instead of the reference's independent draws.
+  """
+  do_color = bool(rng.random() > 0.5)
+  do_flip = bool(rng.random() > 0.5)
+  u = rng.random(4) if use_affine else None
+  jitters = []
+  if do_color:
+    n = 3 + int(use_affine)
+    jitters = ([augment.sample_color_jitter(rng)] * n if shared_color_jitter
+               else [augment.sample_color_jitter(rng) for _ in range(n)])
+  return SampleDraws(do_color, do_flip, u, tuple(jitters))
+
+
 def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: int, width: int,
                  use_affine: bool = True, shared_color_jitter: bool = False,
                  depth_size: str = "input") -> Batch:
@@ -594,14 +637,40 @@ def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: in
   Returns:
     dict of numpy arrays.
   """
-  rng = np.random.default_rng([int(seed), int(epoch), int(t)])
-  do_color = bool(rng.random() > 0.5)
-  do_flip = bool(rng.random() > 0.5)
-  params = _affine.sample_affine_params(rng, 1, height, width) if use_affine else None
+  draws = draw_sample(np.random.default_rng([int(seed), int(epoch), int(t)]),
+                      use_affine=use_affine, shared_color_jitter=shared_color_jitter)
+  return sample_from_draws(split, t, draws, height=height, width=width, depth_size=depth_size)
+
+
+def sample_from_draws(split: FrameSplit, t: int, draws: SampleDraws, *, height: int, width: int,
+                      depth_size: str = "input") -> Batch:
+  """The training sample of triplet ``t`` made with the given random choices.
+
+  ``train_sample`` is this with ``draw_sample``'s draws; given the reference
+  loader's own draws it reproduces that loader's sample
+  (``experiments/parity_data.py``).
+
+  Args:
+    split: the split.
+    t: triplet index.
+    draws: the sample's random choices (the affine view iff
+      ``draws.affine_uniforms`` is not None).
+    height, width: network input size.
+    depth_size: ``"input"`` or ``"native"`` (see the module docstring).
+
+  Returns:
+    dict of numpy arrays (the keys of the module docstring, without B).
+  """
+  use_affine = draws.affine_uniforms is not None
+  n_aug = 3 + int(use_affine)
+  if draws.color_aug and len(draws.jitters) != n_aug:
+    raise ValueError(f"{len(draws.jitters)} ColorJitter draws for {n_aug} augmented images")
+  params = (_affine.affine_params_from_uniforms(np.asarray(draws.affine_uniforms)[None], height,
+                                                width) if use_affine else None)
 
   exs = _read_triplet(split, t)
   natives = [Image.fromarray(np.asarray(ex["image"])) for ex in exs]
-  if do_flip:
+  if draws.flip:
     natives = [img.transpose(Image.FLIP_LEFT_RIGHT) for img in natives]
   frames = [augment.resize_lanczos(img, width, height) for img in natives]
   to_jitter = list(frames)
@@ -610,12 +679,8 @@ def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: in
     views = [augment.affine_view(img, p["wr"], p["hr"], p["angle"], p["w0"], p["h0"], width, height)
              for img in natives]
     to_jitter.append(views[1])
-  if do_color:
-    if shared_color_jitter:
-      draws = [augment.sample_color_jitter(rng)] * len(to_jitter)
-    else:
-      draws = [augment.sample_color_jitter(rng) for _ in to_jitter]
-    jittered = [augment.apply_color_jitter(img, d) for img, d in zip(to_jitter, draws)]
+  if draws.color_aug:
+    jittered = [augment.apply_color_jitter(img, d) for img, d in zip(to_jitter, draws.jitters)]
   else:
     jittered = to_jitter
 
@@ -629,8 +694,8 @@ def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: in
       "frames_aug": np.stack([augment.to_float(f) for f in jittered[:3]]),
       "K": K,
       "inv_K": inverse_intrinsics(K),
-      "flip": np.bool_(do_flip),
-      "color_aug": np.bool_(do_color),
+      "flip": np.bool_(draws.flip),
+      "color_aug": np.bool_(draws.color_aug),
       "index": np.int32(t),
   }
   if use_affine:
@@ -640,7 +705,7 @@ def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: in
     out.update({k: v[0] for k, v in entries.items()})
     out["crop_offset"] = np.array([p["w0"], p["h0"]], np.int32)
   if split.has_depth:
-    depth = _depth_of(exs[1], do_flip)
+    depth = _depth_of(exs[1], draws.flip)
     if depth_size == "input":
       if depth is None:
         _pad_depth(split, depth, t)  # raises
