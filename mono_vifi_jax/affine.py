@@ -137,7 +137,11 @@ def rectification_matrix(K3: np.ndarray, ratio: np.ndarray, angle_deg: np.ndarra
   reference does), and ``(Rc·X)_z = Z / ratio``.
 
   R, τ and the products are float32 as in the reference (trigonometry and the
-  vectors in float64, then rounded).
+  vectors in float64, then rounded), and every matrix product sums its terms
+  in order, each rounded to float32 without fused multiply-adds
+  (``_matmul32``), as PyTorch's CPU kernel does for these 3×3 products; a BLAS
+  product (FMA) differs from it by 1 ulp in most matrices
+  (``experiments/parity_data.py``).
 
   Args:
     K3: ``[B, 3, 3]`` (or ``[3, 3]``) pixel intrinsics at H×W.
@@ -171,10 +175,23 @@ def rectification_matrix(K3: np.ndarray, ratio: np.ndarray, angle_deg: np.ndarra
   h0 = np.asarray(h0, np.float64).reshape(-1)
   v = np.stack([-fs * wr / 2, -fs * hr / 2, fs - 1], -1).astype(np.float32)
   off = np.stack([(wr / 2 - w0) * fs, (hr / 2 - h0) * fs, zero], -1).astype(np.float32)
-  tau = np.einsum("bij,bj->bi", rot, v) + off
-  rc = np.matmul(np.matmul(inv_K3, rot), K3)
-  rc[:, :, 2] += np.einsum("bij,bj->bi", inv_K3, tau)
+  tau = _matmul32(rot, v[..., None])[..., 0] + off
+  rc = _matmul32(_matmul32(inv_K3, rot), K3)
+  rc[:, :, 2] += _matmul32(inv_K3, tau[..., None])[..., 0]
   return rc.astype(np.float32)
+
+
+def _matmul32(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+  """float32 ``a @ b`` (``[..., m, k] @ [..., k, n]``), summed in k order without FMA.
+
+  Each product ``a_ik·b_kj`` is rounded to float32, then added to the running
+  sum (rounded again): PyTorch's CPU result for small matrices, bit for bit.
+  """
+  a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+  acc = a[..., :, 0:1] * b[..., 0:1, :]
+  for k in range(1, a.shape[-1]):
+    acc = acc + a[..., :, k:k + 1] * b[..., k:k + 1, :]
+  return acc
 
 
 def rectify_pose(T: Array, Rc: Array) -> Array:

@@ -150,11 +150,14 @@ def test_sampling_is_deterministic_and_in_range():
 # ---------------------------------------------------------------------------
 
 def test_rectification_matches_reference_float32_arithmetic():
-  p = _params(11, batch=4)
-  k = _pixel_k(4)
+  # Bit for bit: torch's float32 3x3 products sum in order without FMA, and so does Rc
+  # (a BLAS product differs by 1 ulp in most of these matrices).
+  n = 64
+  p = _params(11, batch=n)
+  k = _pixel_k(n)
   rc = affine.rectification_matrix(k, p["ratio"], p["angle"], p["w0"], p["h0"], p["wr"], p["hr"])
-  assert rc.dtype == np.float32 and rc.shape == (4, 3, 3)
-  for b in range(4):
+  assert rc.dtype == np.float32 and rc.shape == (n, 3, 3)
+  for b in range(n):
     ratio, angle = float(p["ratio"][b]), float(p["angle"][b])
     wr, hr, w0, h0 = (int(p[n][b]) for n in ("wr", "hr", "w0", "h0"))
     k4 = np.eye(4, dtype=np.float32)
@@ -168,7 +171,25 @@ def test_rectification_matches_reference_float32_arithmetic():
         [(wr / 2 - w0) * fs, (hr / 2 - h0) * fs, 0])
     ref = ikt @ rot @ kt
     ref[:, 2] += ikt @ tau
-    np.testing.assert_allclose(rc[b], ref.numpy(), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(rc[b], ref.numpy())
+
+
+def test_matmul32_sums_in_order_without_fma():
+  a = np.array([[1.0, 2.0 ** -24, -1.0]], np.float32)
+  b = np.array([[1.0], [1.0], [1.0 + 2.0 ** -23]], np.float32)
+  # In order: 1 + 2^-24 rounds to 1 (ties to even), then 1 - (1 + 2^-23) = -2^-23.
+  np.testing.assert_array_equal(affine._matmul32(a, b), [[-(2.0 ** -23)]])
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(50, 3, 3)).astype(np.float32)
+  y = rng.normal(size=(50, 3, 3)).astype(np.float32)
+  want = np.zeros_like(x)
+  for i in range(3):
+    for j in range(3):
+      acc = np.float32(0)
+      for kk in range(3):
+        acc = np.float32(acc + np.float32(x[:, i, kk] * y[:, kk, j]))
+      want[:, i, j] = acc
+  np.testing.assert_array_equal(affine._matmul32(x, y), want)
 
 
 def test_rectification_geometric_meaning(rng):
