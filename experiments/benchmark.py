@@ -9,7 +9,10 @@
 and ``--mode multi`` time the predictor's forward pass on ``--batch_size``
 random frames (1 by default): single-frame (encoder + decoder) and
 multi-frame (IFRNet-``--vfi_size`` flows, encoder on three frames, fusion,
-multi-frame decoder), as the official evaluation runs them. Compile time is
+multi-frame decoder), as the official evaluation runs them. ``--mode stream``
+times what ``evaluation.streaming`` computes per new frame of a video for the
+same multi-frame depth: the encoder on that frame alone (its neighbours'
+features are cached), then IFRNet, fusion and decoder. Compile time is
 measured apart. It prints and writes as JSON: compile time, seconds per call
 (median over ``--steps`` after the first), samples/s, and peak memory
 (``memory_stats`` where the backend reports it, else the process's peak RSS,
@@ -33,7 +36,7 @@ _CONFIG = config_flags.DEFINE_config_file(
     "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR", "Run configuration.",
     lock_config=True)
 _MODE = flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
-                          "The train step, or single-/multi-frame inference.")
+                          "The train step, or single-/multi-frame inference (stream: per new frame of a video).")
 _STEPS = flags.DEFINE_integer("steps", 5, "Timed calls after the compiled first one.")
 _BATCH = flags.DEFINE_integer("batch_size", 1, "Inference batch size (the step uses config.batch_size).")
 _VFI_SIZE = flags.DEFINE_enum("vfi_size", "small", ("small", "large"),

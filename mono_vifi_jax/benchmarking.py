@@ -16,13 +16,31 @@ def peak_memory_bytes():
   return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024, "host peak RSS"
 
 
+class ProgramSequence:
+  """Compiled programs that one timed call runs in turn (the streaming predictor's
+  ``encode`` and ``decode``); ``program_memory`` and ``program_flops`` add theirs up."""
+
+  def __init__(self, programs):
+    self.programs = tuple(programs)
+
+  def as_text(self) -> str:
+    return "\n".join(p.as_text() for p in self.programs)
+
+
 def program_memory(compiled):
   """XLA's own account of a compiled program's buffers, in bytes (or {} where unknown).
 
   ``temp`` is the peak of the intermediate buffers XLA allocates while the
   program runs; ``argument``/``output`` are its inputs and results (aliased
   where donated). On the CPU the process's peak RSS also holds the compiler.
+  For a ``ProgramSequence``, each entry is the sum over its programs.
   """
+  if isinstance(compiled, ProgramSequence):
+    out = {}
+    for p in compiled.programs:
+      for k, v in program_memory(p).items():
+        out[k] = out.get(k, 0) + v
+    return out
   try:
     m = compiled.memory_analysis()
   except Exception:  # pylint: disable=broad-except
@@ -37,7 +55,9 @@ def program_memory(compiled):
 def program_flops(compiled) -> float:
   """The floating-point operations of one call of a compiled program, by XLA's cost
   analysis (0.0 where the backend gives none). On the CPU a convolution counts
-  2·(multiply-adds), as on accelerators."""
+  2·(multiply-adds), as on accelerators. A ``ProgramSequence`` counts all its programs."""
+  if isinstance(compiled, ProgramSequence):
+    return float(sum(program_flops(p) for p in compiled.programs))
   try:
     cost = compiled.cost_analysis()
   except Exception:  # pylint: disable=broad-except
@@ -119,7 +139,7 @@ def collective_bytes(hlo_text: str):
   return out
 
 
-INFERENCE_MODES = ("single", "multi")
+INFERENCE_MODES = ("single", "multi", "stream")
 
 
 def compile_inference(config, mode: str, batch_size: int = 1, vfi_size: str = "small"):
@@ -128,12 +148,17 @@ def compile_inference(config, mode: str, batch_size: int = 1, vfi_size: str = "s
   ``mode="single"``: encoder and depth decoder on one frame. ``mode="multi"``:
   the multi-frame model as the official ``evaluate_depth_mf.py`` runs it: the
   interpolator's flows and mask of (−1, +1) (IFRNet-``vfi_size``), the encoder on
-  the three frames, the fusion module and the multi-frame decoder. Random
-  weights (timings do not depend on the values), eval-mode BatchNorm.
+  the three frames, the fusion module and the multi-frame decoder.
+  ``mode="stream"``: the same multi-frame depth as ``evaluation.streaming``
+  computes it for each new frame of a video: the encoder on that frame only
+  (the neighbours' features are cached), then the interpolator, fusion and
+  decoder (batch 1). Random weights (timings do not depend on the values),
+  eval-mode BatchNorm.
 
   Returns:
-    ``(run, compiled, compile_seconds)``: ``run()`` computes one batch and
-    blocks until done; ``compiled`` is the XLA executable.
+    ``(run, compiled, compile_seconds)``: ``run()`` computes one batch (one
+    frame for ``stream``) and blocks until done; ``compiled`` is the XLA
+    executable (a ``ProgramSequence`` of ``encode`` and ``decode`` for ``stream``).
   """
   # pylint: disable=import-outside-toplevel
   import jax
@@ -147,6 +172,8 @@ def compile_inference(config, mode: str, batch_size: int = 1, vfi_size: str = "s
   variables = nets.init(jax.random.PRNGKey(0), config.height, config.width)
   frames = np.random.default_rng(0).random((batch_size, 3, config.height, config.width, 3),
                                            np.float32)
+  if mode == "stream":
+    return _compile_streaming(nets, variables, frames[:1, 1])
   kwargs = dict(nets=nets, single=mode == "single", multi=mode == "multi")
   t0 = time.time()
   compiled = predictor.forward.lower(variables, frames, **kwargs).compile()
@@ -157,6 +184,31 @@ def compile_inference(config, mode: str, batch_size: int = 1, vfi_size: str = "s
     jax.block_until_ready(compiled(variables, frames))
 
   return run, compiled, compile_s
+
+
+def _compile_streaming(nets, variables, frame):
+  """``compile_inference``'s ``stream`` mode: one new frame's encode and decode."""
+  # pylint: disable=import-outside-toplevel
+  import jax
+  from mono_vifi_jax.evaluation import streaming
+  t0 = time.time()
+  enc = streaming.encode.lower(variables, frame, nets=nets, name="encoder").compile()
+  feats = jax.eval_shape(lambda v, x: streaming.encode(v, x, nets=nets, name="encoder"),
+                         variables, frame)
+  kwargs = dict(nets=nets, single=False, multi=True, post_process=False)
+  dec = streaming.decode.lower(variables, frame, frame, feats, feats, feats, feats,
+                               **kwargs).compile()
+  compile_s = time.time() - t0
+  frame = jax.device_put(frame)
+  cached = {"feats": enc(variables, frame)}
+
+  def run():
+    new = enc(variables, frame)  # the arriving frame; the others' features are cached
+    jax.block_until_ready(dec(variables, frame, frame, cached["feats"], cached["feats"], new,
+                              cached["feats"]))
+    cached["feats"] = new
+
+  return run, ProgramSequence([enc, dec]), compile_s
 
 
 def time_calls(run, steps: int, warmup: int = 1):
