@@ -256,3 +256,20 @@ def si_log_loss(pred: Array, target: Array, mask: Optional[Array] = None,
   count = hw_sum(mask) + COUNT_EPS
   per_sample = hw_sum(log_diff ** 2) / count - beta * hw_sum(log_diff) ** 2 / count ** 2
   return jnp.mean(per_sample)
+
+
+def svdc_loss(depth_sf: Array, depth_mf: Array) -> Array:
+  """Standard-view depth consistency (SVDC), the triplet loss's first term.
+
+  ``si_log_loss(depth_sf, depth_mf)``: the single- and multi-frame depths of the
+  same (standard) view pulled together, with gradients into both
+  (docs/conventions.md §7). The two scale-aware terms (SADC, against the
+  affine view's restored depth) are ``affine.sadc_loss``.
+
+  Args:
+    depth_sf, depth_mf: ``[B, H, W, 1]`` positive depths of one target.
+
+  Returns:
+    Scalar (batch mean).
+  """
+  return si_log_loss(depth_sf, depth_mf)

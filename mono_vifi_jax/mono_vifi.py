@@ -257,6 +257,28 @@ def _take(tree, idx):
 TARGETS = ("0", "nt", "pt")  # t, t−½, t+½
 BASE_TERMS = tuple(f"{kind}_{x}" for kind in ("sf", "mf", "affine") for x in TARGETS)
 
+# The network calls of one step by name, in the reference's order (docs/conventions.md §3).
+# Frames: c = plain, a = colour-augmented, r = affine view; −1, 0, +1 real, n_t / p_t
+# the virtual frames at t−½ / t+½.
+# The interpolator's calls and the pair each interpolates: n_t, p_t, and (c−1, c+1) for
+# the flows and mask of t (the reference's onlyFlow call).
+VFI_CALLS = (("n_t", ("c-1", "c0")), ("p_t", ("c0", "c+1")), ("flows_t", ("c-1", "c+1")))
+# The shared encoder's calls (the affine views only with the affine branch).
+ENCODER_CALLS = ("a0", "n_t", "p_t", "a-1", "a+1", "r0", "r_n_t", "r_p_t")
+# Per target, in TARGETS order (t, t−½, t+½):
+SF_CALLS = ("a0", "n_t", "p_t")          # the encoder call its single-frame depth decodes
+AFFINE_CALLS = ("r0", "r_n_t", "r_p_t")  # ... and its affine view's (the SADC term)
+MF_CALLS = (("a-1", "a0", "a+1"),        # the (previous, centre, next) calls the fusion
+            ("a-1", "n_t", "a0"),        # aligns ...
+            ("a0", "p_t", "a+1"))
+MF_FLOWS = ("flows_t", "n_t", "p_t")     # ... with the flows and mask of this VFI call
+
+
+def _call_index(calls, names):
+  """Positions of ``names`` in a call list (``ENCODER_CALLS``, or ``VFI_CALLS``' names)."""
+  order = [c if isinstance(c, str) else c[0] for c in calls]
+  return [order.index(n) for n in names]
+
 
 def _intrinsics(batch: Batch) -> Tuple[Array, Array]:
   """(K, K⁻¹) ``[B, 4, 4]``: the batch's host ``inv_K`` when given (numpy's pinv, as the reference)."""
@@ -335,14 +357,16 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   bsz = c.shape[0]
   embt = jnp.full((bsz, 1, 1, 1), EMBT, jnp.float32)
   stack = lambda *xs: jnp.stack(xs)
+  plain = {"c-1": c_m1, "c0": c_0, "c+1": c_1}
 
-  # 1. The frozen interpolator, 3 calls: (c−1, c0) -> n_t at t−½, (c0, c1) -> p_t at
-  #    t+½, (c−1, c1) -> flows and mask of t (the reference's onlyFlow call).
+  # 1. The frozen interpolator, 3 calls (VFI_CALLS): n_t at t−½, p_t at t+½, and the
+  #    flows and mask of t.
   vfi = jax.lax.stop_gradient(map_calls(
       lambda x0, x1: nets.vfi.apply(vfi_variables, x0, x1, embt[:x0.shape[0]]),
-      stack(c_m1, c_0, c_m1), stack(c_0, c_1, c_1), data_shards=data_shards))
-  n_t, p_t = vfi["pred"][0], vfi["pred"][1]
-  by_target = [2, 0, 1]  # VFI call of each target in TARGETS order
+      jnp.stack([plain[pair[0]] for _, pair in VFI_CALLS]),
+      jnp.stack([plain[pair[1]] for _, pair in VFI_CALLS]), data_shards=data_shards))
+  n_t, p_t = (vfi["pred"][i] for i in _call_index(VFI_CALLS, ("n_t", "p_t")))
+  by_target = jnp.array(_call_index(VFI_CALLS, MF_FLOWS))  # VFI call of each target
 
   # 2. Poses, 6 calls, the earlier frame first; backward pairs are inverted.
   firsts = stack(a_m1, a_0, c_m1, n_t, c_m1, p_t)
@@ -351,12 +375,14 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   t_prev, t_next, pose_stats = _pose_transforms(nets, params, batch_stats, firsts, seconds,
                                                 train=train, data_shards=data_shards)
 
-  # 3. The shared encoder, 8 calls in the reference's order.
-  enc_inputs = [a_0, n_t, p_t, a_m1, a_1]
+  # 3. The shared encoder, 8 calls (ENCODER_CALLS).
+  frame_of = {"a0": a_0, "n_t": n_t, "p_t": p_t, "a-1": a_m1, "a+1": a_1}
   if use_affine:
     angle, box, ratio = batch["angle"], batch["box"], batch["ratio"]
-    enc_inputs += [batch["frame_affine_aug"].astype(jnp.float32),
-                   affine.affine_image(n_t, angle, box), affine.affine_image(p_t, angle, box)]
+    frame_of.update({"r0": batch["frame_affine_aug"].astype(jnp.float32),
+                     "r_n_t": affine.affine_image(n_t, angle, box),
+                     "r_p_t": affine.affine_image(p_t, angle, box)})
+  enc_inputs = [frame_of[name] for name in ENCODER_CALLS if name in frame_of]
   #    Drop path (Lite-Mono) draws an independent mask in every call.
   enc_rngs = (jax.random.split(jax.random.fold_in(rng, DROPOUT_STREAM), len(enc_inputs))
               if train and nets.backbone.uses_dropout_rng else None)
@@ -365,18 +391,19 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       jnp.stack(enc_inputs), train=train, rngs=enc_rngs, data_shards=data_shards)
 
   # 4. Single-frame (and affine-view) disparities from the one depth decoder.
-  sf_calls = [0, 1, 2] + ([5, 6, 7] if use_affine else [])
+  sf_calls = _call_index(ENCODER_CALLS, SF_CALLS + (AFFINE_CALLS if use_affine else ()))
   disp_sf = map_calls(lambda f: nets.depth.apply({"params": params["depth"]}, f),
                       _take(feats, sf_calls), data_shards=data_shards)
   disp_sf = disp_sf.astype(jnp.float32)  # losses in float32 also with bfloat16 compute
 
-  # 5. Multi-frame: neighbour features aligned by the VFI flows and fused.
+  # 5. Multi-frame (MF_CALLS): neighbour features aligned by the VFI flows and fused.
   #    t: (−1, 0, +1); nt: (−1, nt, 0); pt: (0, pt, +1).
+  mf_feats = [_take(feats, _call_index(ENCODER_CALLS, [calls[k] for calls in MF_CALLS]))
+              for k in range(3)]  # previous, centre, next
   fused = map_calls(lambda fp, fc, fn, flp, fln, m: nets.fusion_module.apply(
       {"params": params["fusion_module"]}, fp, fc, fn, flp, fln, m),
-      _take(feats, [3, 3, 0]), _take(feats, [0, 1, 2]), _take(feats, [4, 0, 4]),
-      vfi["flow0"][jnp.array(by_target)], vfi["flow1"][jnp.array(by_target)],
-      vfi["mask"][jnp.array(by_target)], data_shards=data_shards)
+      *mf_feats, vfi["flow0"][by_target], vfi["flow1"][by_target], vfi["mask"][by_target],
+      data_shards=data_shards)
   disp_mf = map_calls(lambda f: nets.depth_mf.apply({"params": params["depth_mf"]}, f), fused,
                       data_shards=data_shards)
   disp_mf = disp_mf.astype(jnp.float32)
@@ -393,7 +420,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   depths = [depth_sf[:3], depth_mf]
   if use_affine:
     r = batch["frames_affine"].astype(jnp.float32)
-    targets += [r[:, 1], enc_inputs[6], enc_inputs[7]]
+    targets += [r[:, 1], frame_of["r_n_t"], frame_of["r_p_t"]]
     srcs += [(r[:, 0], r[:, 2])] * 3
     rectify = jax.vmap(affine.rectify_pose, in_axes=(0, None))
     poses_prev.append(rectify(t_prev, batch["Rc"]))
@@ -411,7 +438,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       jax.random.split(rng, n_base))
 
   # 7. Depth consistency: SVDC (single vs multi-frame) and SADC (affine view restored).
-  svdc = jax.vmap(losses.si_log_loss)(depth_sf[:3], depth_mf)
+  svdc = jax.vmap(losses.svdc_loss)(depth_sf[:3], depth_mf)
   loss_base = jnp.sum(base_values)
   loss_dc = jnp.sum(svdc)
   terms: Dict[str, Array] = {}
@@ -485,8 +512,9 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   return loss, ({"encoder": enc_stats, "pose_encoder": pose_stats}, terms, outputs)
 
 
-# The objectives ``train_step.train_step`` can optimise, by name: the function of this module.
-OBJECTIVES = {"mono_vifi": "compute_losses", "monocular": "monocular_losses"}
+# The objectives a run can optimise (``train_step.train_step``'s ``objective``), by the
+# names the trainer's phases use: the official one, and the monocular warm-up.
+OBJECTIVES = {"mono_vifi": compute_losses, "monocular": monocular_losses}
 
 
 def multi_from_single(params: Mapping[str, Any]) -> Dict[str, Any]:

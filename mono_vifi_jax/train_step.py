@@ -111,17 +111,19 @@ def _set_lr(opt_state, lr):
 def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi.Networks,
                tx: optax.GradientTransformation, schedule: Callable[[Array], Array],
                clip_norm: float = 5.0, encoder_double_update: bool = True, lamda: float = 0.2,
-               use_affine: bool = True, objective: str = "mono_vifi",
+               use_affine: bool = True, objective: Callable = mono_vifi.compute_losses,
                smoothness_weight: float = 1e-3,
                lr_scales: Optional[Mapping[str, float]] = None,
                data_shards: int = 1) -> Tuple[TrainState, Dict[str, Array]]:
   """One optimiser step. Pure; bind the keyword arguments and ``jax.jit`` it.
 
-  ``objective`` is one of ``mono_vifi.OBJECTIVES``: ``"mono_vifi"`` (the
-  official one) or ``"monocular"`` (the warm-up). The encoder is updated twice
-  only where the official optimiser would see it twice, i.e. with
-  ``encoder_double_update`` and the Mono-ViFI objective; the monocular
-  objective has one encoder, as monodepth2. ``lr_scales`` maps the name of a
+  ``objective`` is the loss: ``mono_vifi.compute_losses`` (the official one) or
+  any function of its signature and outputs, such as
+  ``mono_vifi.monocular_losses`` (the warm-up). With ``encoder_double_update``
+  the shared encoder is updated twice, as the official optimiser, whose
+  parameter list holds it twice, does under the Mono-ViFI objective; callers
+  that optimise the monocular objective (one encoder, as monodepth2) pass
+  False. ``lr_scales`` maps the name of a
   non-encoder network (``"depth"``, ``"pose"``, ...) to a multiplier of its
   AdamW update, weight decay included, i.e. of its learning rate (the demo's
   warm-up uses it for the depth decoder; not official). ``data_shards`` is the
@@ -135,19 +137,15 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   """
   rng = jax.random.fold_in(state.rng, state.step)
 
-  if objective not in mono_vifi.OBJECTIVES:
-    raise ValueError(f"unknown objective {objective!r}; choose one of {sorted(mono_vifi.OBJECTIVES)}")
-  compute = getattr(mono_vifi, mono_vifi.OBJECTIVES[objective])  # looked up per call
-
   def loss_fn(params):
-    loss, (new_stats, terms, _) = compute(
+    loss, (new_stats, terms, _) = objective(
         params, state.batch_stats, state.vfi, batch, rng, nets=nets, lamda=lamda,
         use_affine=use_affine, smoothness_weight=smoothness_weight, train=True,
         data_shards=data_shards)
     return loss, (new_stats, terms)
 
   grads, (new_stats, terms) = jax.grad(loss_fn, has_aux=True)(state.params)
-  copies = 2 if encoder_double_update and objective == "mono_vifi" else 1
+  copies = 2 if encoder_double_update else 1
   new_params, opt_state, norms = apply_gradients(
       state, grads, tx=tx, schedule=schedule, clip_norm=clip_norm, encoder_copies=copies,
       lr_scales=lr_scales, backbone=getattr(nets, "backbone", None))

@@ -185,11 +185,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   start = int(jax.device_get(state.step))
 
   # One jitted step per objective: the monocular warm-up (if any), then Mono-ViFI.
+  # Only the Mono-ViFI objective sees the shared encoder twice (docs/conventions.md §2).
   step_fns = {objective: ts.jit_train_step(
       mesh=mesh, nets=nets, tx=tx, schedule=schedule, clip_norm=config.clip_norm,
-      encoder_double_update=config.encoder_double_update, lamda=config.lamda,
-      use_affine=config.use_affine, smoothness_weight=config.smoothness_weight,
-      objective=objective,
+      encoder_double_update=config.encoder_double_update and objective == "mono_vifi",
+      lamda=config.lamda, use_affine=config.use_affine,
+      smoothness_weight=config.smoothness_weight, objective=mono_vifi.OBJECTIVES[objective],
       lr_scales=({"depth": depth_lr_scale} if objective == "monocular" and depth_lr_scale != 1.0
                  else None)) for objective in ("monocular", "mono_vifi")}
   objective_of = lambda step: "monocular" if step < warmup else "mono_vifi"

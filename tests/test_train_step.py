@@ -1,6 +1,6 @@
 """The train step against PyTorch's optimiser, scheduler and a 2-device run.
 
-* A toy objective swapped in for ``mono_vifi.compute_losses`` drives the real
+* A toy objective given in place of ``mono_vifi.compute_losses`` drives the real
   ``train_step`` update code (clip, encoder double update, schedule) for several
   steps; ``torch.optim.AdamW`` + ``clip_grad_norm_`` + ``MultiStepLR`` fed the
   same gradients, with the encoder parameters listed twice exactly as the
@@ -125,14 +125,13 @@ def _toy_compute_losses(params, batch_stats, vfi_variables, batch, rng, **unused
   return loss, (new_stats, {"loss": loss}, {})
 
 
-def _run_toy(monkeypatch, double):
-  monkeypatch.setattr(mono_vifi, "compute_losses", _toy_compute_losses)
+def _run_toy(double):
   tx = train_step.make_optimizer(lr=TOY_LR)
   schedule = train_step.step_decay_schedule(TOY_LR, TOY_STEPS_PER_EPOCH, TOY_MILESTONES)
   rng = jax.random.PRNGKey(5)
   state = train_step.create_train_state(_toy_variables(), jnp.array(rng), tx)  # (donated)
   step = train_step.jit_train_step(nets=None, tx=tx, schedule=schedule, clip_norm=TOY_CLIP,
-                                   encoder_double_update=double)
+                                   encoder_double_update=double, objective=_toy_compute_losses)
   metrics = []
   for scale in TOY_SCALES:
     state, m = step(state, {"scale": jnp.float32(scale)})
@@ -155,8 +154,8 @@ def _run_torch_toy(rng, double):
 
 
 @pytest.mark.parametrize("double", [True, False])
-def test_update_matches_torch_adamw_and_clip(monkeypatch, double):
-  state, metrics, rng = _run_toy(monkeypatch, double)
+def test_update_matches_torch_adamw_and_clip(double):
+  state, metrics, rng = _run_toy(double)
   want, norms, lrs = _run_torch_toy(rng, double)
   np.testing.assert_allclose([m["grad_norm"] for m in metrics], norms, rtol=1e-5)
   np.testing.assert_allclose([m["learning_rate"] for m in metrics], lrs, rtol=1e-6)
@@ -176,18 +175,17 @@ def test_update_matches_torch_adamw_and_clip(monkeypatch, double):
   np.testing.assert_array_equal(state.batch_stats["encoder"]["mean"], len(TOY_SCALES))
 
 
-def test_double_update_differs_from_single(monkeypatch):
+def test_double_update_differs_from_single():
   """Teeth for the test above: the two modes give clearly different encoders."""
-  double, _, _ = _run_toy(monkeypatch, True)
-  single, _, _ = _run_toy(monkeypatch, False)
+  double, _, _ = _run_toy(True)
+  single, _, _ = _run_toy(False)
   diff = np.max(np.abs(double.params["encoder"]["conv"] - single.params["encoder"]["conv"]))
   assert diff > 1e-2
 
 
-def test_lr_scales_multiply_one_networks_update(monkeypatch):
+def test_lr_scales_multiply_one_networks_update():
   """``lr_scales={"depth": s}`` (the warm-up's ``warmup_depth_lr_scale``) scales
   that network's AdamW update, weight decay included, by s; the rest is unchanged."""
-  monkeypatch.setattr(mono_vifi, "compute_losses", _toy_compute_losses)
   tx = train_step.make_optimizer(lr=TOY_LR)
   start = jax.device_get(_toy_variables())
   moved = {}
@@ -195,7 +193,8 @@ def test_lr_scales_multiply_one_networks_update(monkeypatch):
     state = train_step.create_train_state(jax.tree_util.tree_map(jnp.array, start),
                                           jax.random.PRNGKey(5), tx)
     step = train_step.jit_train_step(nets=None, tx=tx, schedule=lambda s: jnp.float32(TOY_LR),
-                                     clip_norm=TOY_CLIP, lr_scales=scales)
+                                     clip_norm=TOY_CLIP, lr_scales=scales,
+                                     objective=_toy_compute_losses)
     state, _ = step(state, {"scale": jnp.float32(1.0)})
     moved[scales is None] = jax.tree_util.tree_map(
         np.subtract, jax.device_get(state.params), {k: v["params"] for k, v in start.items()

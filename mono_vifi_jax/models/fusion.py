@@ -1,10 +1,17 @@
 """Mono-ViFI's multi-frame feature fusion module, in NHWC.
 
-The depth encoder's features of the previous and next frames are warped to the
-centre frame with IFRNet's flows (centre→prev, centre→next), each branch is
-tagged with a Fourier encoding of its flow, the two neighbours are blended with
-IFRNet's merge mask, and a 1×1 ConvBlock per level maps
-``cat[centre, blended]`` back to the encoder's channel count.
+At every encoder level, in the paper's two steps:
+
+* **MAFA**, motion-aware feature alignment (``mafa``): the previous and next
+  frames' features are warped to the centre frame with IFRNet's flows
+  (centre→prev, centre→next), and each is tagged with a Fourier encoding of
+  its flow;
+* **OAFF**, occlusion-alleviated feature fusion (``oaff``): the two aligned
+  neighbours are blended with IFRNet's merge mask, ``m·prev + (1 − m)·next``,
+  so that a pixel occluded in one neighbour is taken from the other;
+
+then a 1×1 ConvBlock maps ``cat[centre, its zero-flow encoding, blended]``
+back to the encoder's channel count.
 
 Two different downsampled flows are used on purpose, as in the official code:
 
@@ -20,7 +27,7 @@ with ``k = L − 1 − level`` (the official ModuleList is built from the deepes
 level up).
 """
 
-from typing import List, Sequence, Tuple
+from typing import Callable, List, Sequence, Tuple
 
 import flax.linen as nn
 import jax
@@ -89,6 +96,49 @@ def embedding_flows(flow: Array, num_levels: int, first_level_scale: int = 2) ->
       x = halve_flow(x)
     out.append(x)
   return out
+
+
+def mafa(feats: Array, flow: Array, embedding_flow: Array,
+         embed: Callable[[Array], Array]) -> Tuple[Array, Array]:
+  """Motion-aware feature alignment of one neighbour at one level.
+
+  Args:
+    feats: ``[B, h, w, C]`` the neighbour's features at this level.
+    flow: ``[B, H, W, 2]`` the backward flow centre→neighbour at full
+      resolution, in pixels, (x, y); resized to ``h × w`` for the warp
+      (``resize_flow``).
+    embedding_flow: ``[B, h, w, 2]`` the progressively halved flow of this
+      level (``embedding_flows``), which is encoded.
+    embed: the Fourier encoding, ``[..., 2] → [..., 2 + 4·num_freqs]``.
+
+  Returns:
+    ``(aligned, embedding)``: the features bilinearly warped to the centre frame
+    (``warp.flow_warp``, border clamp), ``[B, h, w, C]``, and the flow's
+    encoding, ``[B, h, w, 2 + 4·num_freqs]``.
+  """
+  h, w = feats.shape[1:3]
+  return flow_warp(feats, resize_flow(flow, (h, w))), embed(embedding_flow)
+
+
+def oaff(mask: Array, prev_parts: Sequence[Array], next_parts: Sequence[Array]) -> List[Array]:
+  """Occlusion-alleviated feature fusion: the neighbours blended by IFRNet's merge mask.
+
+  ``m·prev + (1 − m)·next`` for each part (the aligned features, the flow
+  encodings), with ``m`` the mask resized to the parts' level (bilinear,
+  ``align_corners=False``). Blending part by part gives the values of blending
+  their concatenation; XLA's CPU fusion of one blend over a concatenation of
+  gathers and sines ran 3× slower.
+
+  Args:
+    mask: ``[B, H, W, 1]`` the weight of the previous frame, full resolution.
+    prev_parts, next_parts: matching lists of ``[B, h, w, C_k]``.
+
+  Returns:
+    The blended parts.
+  """
+  h, w = prev_parts[0].shape[1:3]
+  m = resize_bilinear(mask, (h, w))
+  return [m * p + (1.0 - m) * n for p, n in zip(prev_parts, next_parts)]
 
 
 def _log2(scale: int) -> int:
@@ -166,13 +216,9 @@ class FusionModule(nn.Module):
       # The centre frame's flow to itself is zero: input and sin terms 0, cos terms 1.
       centre_emb = jnp.broadcast_to(self._embed(jnp.zeros((1, 1, 1, 2), f_c.dtype)),
                                     (b, h, w, encoded_channels(self.num_freqs)))
-      m = resize_bilinear(mask, (h, w))
-      # cat[centre, m·prev + (1 − m)·next] with prev = cat[warped features, embedding]
-      # (and next alike), blended part by part: the same values, but XLA's CPU
-      # fusion of a blend over a concatenation of gathers and sines ran 3× slower.
-      warped = (m * flow_warp(feats_prev[level], resize_flow(flow_prev, (h, w)))
-                + (1.0 - m) * flow_warp(feats_next[level], resize_flow(flow_next, (h, w))))
-      embedded = m * self._embed(emb_prev[level]) + (1.0 - m) * self._embed(emb_next[level])
+      aligned_prev = mafa(feats_prev[level], flow_prev, emb_prev[level], self._embed)
+      aligned_next = mafa(feats_next[level], flow_next, emb_next[level], self._embed)
+      warped, embedded = oaff(mask, aligned_prev, aligned_next)
       fused.append(jnp.concatenate([f_c, centre_emb, warped, embedded], axis=-1))
     return _FusionConvs(tuple(self.num_ch_enc), name="fusion_conv")(fused)
 
