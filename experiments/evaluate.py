@@ -26,6 +26,13 @@ sq_rel rmse rmse_log a1 a2 a3) and the median/std of the scale ratios; with
 ``--num_vis N`` coloured disparity, Abs-Rel error maps (fixed scale) and panels
 of the first N images under ``vis/``.
 
+With ``--camera_height METRES`` each image is also scored with its own metric
+scale instead of median scaling (``mono_vifi_jax.evaluation.metric_scale``: a
+ground-plane fit to the lower 35 % of the predicted depth at the network size,
+with the dataset's intrinsics), in the tables ``<dataset>/metric``, next to the
+scale's statistics over the dataset and per sequence. Frames where the fit
+fails are listed and excluded from those tables (no fallback).
+
 Run::
 
   python experiments/evaluate.py --weights WEIGHTS_DIR --dataset synthetic \\
@@ -47,7 +54,7 @@ from tqdm import tqdm
 
 from mono_vifi_jax import visualize
 from mono_vifi_jax.data.errors import DataError
-from mono_vifi_jax.evaluation import metrics, protocols
+from mono_vifi_jax.evaluation import metric_scale, metrics, protocols
 from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
 
 DATASETS = ("synthetic", "kitti_eigen", "kitti_benchmark", "cityscapes", "make3d", "folder")
@@ -65,7 +72,7 @@ Sample = Dict[str, Any]
 
 # ----------------------------------------------------------------------------
 # Sample sources: dicts with "name", "frames" [3, h, w, 3], "depth" [H, W] and
-# optionally "regions" {name: bool [H, W]}.
+# optionally "regions" {name: bool [H, W]} and "K" [3, 3] (pixels at h×w).
 # ----------------------------------------------------------------------------
 
 def sequence_triplets(num_frames: int) -> List[Tuple[int, int, int]]:
@@ -142,10 +149,7 @@ def _default_split(store_dir: str) -> str:
 def open_store(store_dir: str, split_name: Optional[str], gt_file: Optional[str] = None):
   """Opens and checks a frame-store split and its GT: ``(FrameSplit, GT list or None)``."""
   from mono_vifi_jax.data import kitti, pipeline
-  if not (pathlib.Path(store_dir) / "dataset_info.json").is_file():
-    raise DataError(store_dir, "not a frame store (no dataset_info.json)",
-                    "Pass the directory that build_kitti/build_cityscapes/... returned")
-  split_name = split_name or _default_split(store_dir)
+  split_name = split_name or _default_split(store_dir)  # names a directory that is no store
   split = pipeline.open_split(store_dir, split_name)
   gts = kitti.load_gt_depths(gt_file) if gt_file else None
   if gts is not None and len(gts) != len(split):
@@ -170,7 +174,7 @@ def store_samples(split, gts: Optional[List[np.ndarray]], height: int, width: in
       else:
         hd, wd = (int(v) for v in batch["depth_hw"][j])
         gt = batch["depth"][j, :hd, :wd]
-      yield {"name": f"{i:05d}", "frames": batch["frames"][j], "depth": gt}
+      yield {"name": f"{i:05d}", "frames": batch["frames"][j], "depth": gt, "K": batch["K"][j]}
       i += 1
 
 
@@ -218,12 +222,43 @@ def _write_vis(out_dir: str, tag: str, sample: Sample, disp: np.ndarray, err: np
       visualize.depth_colorbar(width), visualize.error_colorbar(width)], axis=0, gap=2))
 
 
+def metric_result(fn, disp: np.ndarray, gt: np.ndarray, K: np.ndarray, camera_height: float,
+                  **kw) -> Tuple[metric_scale.MetricScale, protocols.Result]:
+  """Scores one prediction with its own ground-plane scale instead of median scaling.
+
+  Args:
+    fn: a protocol function (``protocols.get_protocol``).
+    disp: ``[h, w]`` sigmoid disparity at the network size.
+    gt: the GT depth, as the protocol takes it.
+    K: ``[3, 3]`` pixel intrinsics at ``[h, w]``.
+    camera_height: metres.
+    **kw: protocol options (``align_corners``); ``scale`` is replaced.
+
+  Returns:
+    ``(fit, result)``: the ``MetricScale`` of the depth ``1 / scaled disparity``
+    and the protocol's result with ``scale=fit.scale``; ``result`` is None when
+    the fit failed (or no pixel is valid).
+  """
+  fit = metric_scale.scale_from_camera_height(protocols.disp_to_depth(disp)[1], K, camera_height)
+  if not fit.ok:
+    return fit, None
+  return fit, fn(disp, gt, **{**kw, "scale": fit.scale})
+
+
 def evaluate_dataset(predictor: Predictor, dataset: str, samples: Iterable[Sample], total: int,
                      *, scale: Optional[float] = None, align_corners: bool = True,
                      ratio_from: str = "region", num_vis: int = 0, vis_dir: Optional[str] = None,
-                     max_images: Optional[int] = None
+                     max_images: Optional[int] = None, camera_height: Optional[float] = None,
+                     intrinsics: Optional[np.ndarray] = None
                      ) -> Dict[Tuple[str, str], metrics.MetricAccumulator]:
-  """Predicts and scores every sample; returns ``{(table name, model): accumulator}``."""
+  """Predicts and scores every sample; returns ``{(table name, model): accumulator}``.
+
+  With ``camera_height`` (metres) also the table ``<dataset>/metric``: each image
+  scaled by ``metric_result`` (the sample's ``K``, else ``intrinsics``). Its
+  entries carry the fit (``fit_*``) and the main table's ratio and Abs Rel of
+  the image (``median_ratio``, ``median_abs_rel``); frames whose fit failed are
+  in its ``skipped`` list as dicts with ``fit_reason``.
+  """
   fn = protocols.get_protocol(dataset)
   kw: Dict[str, Any] = {"scale": scale}
   if dataset != "make3d":
@@ -258,6 +293,19 @@ def evaluate_dataset(predictor: Predictor, dataset: str, samples: Iterable[Sampl
               t.skip(sample["name"])
             else:
               t.add(r, index=done + j, name=sample["name"])
+          if camera_height is not None:
+            fit, r = metric_result(fn, disps[j], sample["depth"], sample.get("K", intrinsics),
+                                   camera_height, **kw)
+            info = {f"fit_{k}": v for k, v in fit.to_dict().items() if k != "camera_height"}
+            t = acc(f"{dataset}/metric", model)
+            if not fit.ok:
+              t.skip({"name": sample["name"], **info})
+            elif r is None:
+              t.skip(sample["name"])
+            else:
+              t.add(r, index=done + j, name=sample["name"],
+                    median_ratio=None if res is None else res["ratio"],
+                    median_abs_rel=None if res is None else res["abs_rel"], **info)
           if vis_dir is not None and done + j < num_vis:
             err = _vis_error(dataset, disps[j], sample["depth"],
                              None if res is None else res["ratio"], scale, align_corners)
@@ -265,6 +313,57 @@ def evaluate_dataset(predictor: Predictor, dataset: str, samples: Iterable[Sampl
       done += len(chunk)
       bar.update(len(chunk))
   return accs
+
+
+def sequence_of(name: str) -> str:
+  """The sequence of a sample named ``<sequence>_<frame>`` (synthetic); ``"all"`` otherwise."""
+  seq, sep, _ = name.rpartition("_")
+  return seq if sep else "all"
+
+
+def metric_summary(acc: metrics.MetricAccumulator) -> Dict[str, Any]:
+  """Scale statistics of a ``<dataset>/metric`` table (``evaluate_dataset``).
+
+  Returns:
+    ``{"scale": scale_statistics over all frames, "scale_per_sequence": {sequence:
+    statistics}, "scale_over_median_ratio": {"mean", "std"}, "fit_failures":
+    [{"name", "reason"}], "failed_frames": what happened to them}``.
+  """
+  failures = [s for s in acc.skipped if isinstance(s, dict)]
+  frames = [(e["name"], e["fit_scale"]) for e in acc.per_image]
+  frames += [(f["name"], np.nan) for f in failures]
+  by_seq: Dict[str, List[float]] = {}
+  for name, value in frames:
+    by_seq.setdefault(sequence_of(name), []).append(value)
+  rel = np.asarray([e["fit_scale"] / e["median_ratio"] for e in acc.per_image
+                    if e.get("median_ratio")], np.float64)
+  return {"scale": metric_scale.scale_statistics([v for _, v in frames]),
+          "scale_per_sequence": {k: metric_scale.scale_statistics(v) for k, v in by_seq.items()},
+          "scale_over_median_ratio": {
+              "mean": float(rel.mean()) if rel.size else np.nan,
+              "std": float(rel.std(ddof=1)) if rel.size > 1 else np.nan},
+          "fit_failures": [{"name": f["name"], "reason": f["fit_reason"]} for f in failures],
+          "failed_frames": "excluded from the metric table (no fallback scale)"}
+
+
+def format_metric_summary(summary: Mapping[str, Any], camera_height: float,
+                          max_failures: int = 10) -> str:
+  """The printout of ``metric_summary``: scale statistics, per sequence, and the failures."""
+  lines = [f" Metric scale (camera height {camera_height:g} m) | "
+           + metric_scale.format_statistics(summary["scale"])]
+  rel = summary["scale_over_median_ratio"]
+  if np.isfinite(rel["mean"]):
+    lines.append(f" Metric scale / median ratio | mean {rel['mean']:.3f} | std {rel['std']:.3f}")
+  per_seq = summary["scale_per_sequence"]
+  if len(per_seq) > 1:
+    for seq, stats in per_seq.items():
+      lines.append(f"   sequence {seq}: {metric_scale.format_statistics(stats)}")
+  failures = summary["fit_failures"]
+  for f in failures[:max_failures]:
+    lines.append(f"   {f['name']}: ground-plane fit failed, frame excluded: {f['reason']}")
+  if len(failures) > max_failures:
+    lines.append(f"   ... {len(failures) - max_failures} more failed frames (see the JSON)")
+  return "\n".join(lines)
 
 
 def _assign(values: Optional[Sequence[str]], datasets: Sequence[str], what: str,
@@ -310,6 +409,9 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--scale", type=float, help="fixed depth scale instead of median scaling")
   p.add_argument("--ratio_from", default="region", choices=protocols.RATIO_FROM,
                  help="median ratio of region tables: from the region or the full mask")
+  p.add_argument("--camera_height", type=float, metavar="METRES",
+                 help="also score each image with its metric scale from a ground-plane fit and "
+                      "this camera height (KITTI, synthetic: 1.65), no median scaling")
   p.add_argument("--num_vis", type=int, default=0, help="write pictures of the first N images")
   p.add_argument("--max_images", type=int, help="evaluate only the first N images per dataset")
   p.add_argument("--output", help="directory for results.json, per-image JSON and pictures")
@@ -329,6 +431,8 @@ def main(argv=None) -> Dict[str, Any]:
   missing = [d for d in stores if d not in data_dirs]
   if missing:
     raise SystemExit(f"--data_dir is needed for {missing} (a frame store directory)")
+  if args.camera_height is not None and not args.camera_height > 0:
+    raise ValueError(f"--camera_height must be a height > 0 in metres, got {args.camera_height}")
 
   # Check every data source before loading weights and compiling.
   opened = {}
@@ -375,17 +479,42 @@ def main(argv=None) -> Dict[str, Any]:
       split, gts = opened[dataset]
       total, samples = len(split), store_samples(split, gts, h, w, predictor.batch_size)
       print(f" {dataset}: {total} samples of {split.name}")
+    intrinsics = None
+    if args.camera_height is not None and dataset == "synthetic":
+      from mono_vifi_jax.data import synthetic  # pylint: disable=import-outside-toplevel
+      intrinsics = synthetic.intrinsics(h, w)[0]
     accs = evaluate_dataset(predictor, dataset, samples, total, scale=args.scale,
                             align_corners=args.align_corners, ratio_from=args.ratio_from,
-                            num_vis=args.num_vis, vis_dir=vis_dir, max_images=args.max_images)
+                            num_vis=args.num_vis, vis_dir=vis_dir, max_images=args.max_images,
+                            camera_height=args.camera_height, intrinsics=intrinsics)
     for (name, model), acc in accs.items():
       table = acc.table()
       results.setdefault(name, {})[model] = table
-      ratio = None if args.scale is not None else (table["ratio_median"], table["ratio_std"])
+      metric = name.endswith("/metric")
+      if metric:
+        table.update(metric_summary(acc))
+      ratio = (None if args.scale is not None or metric else
+               (table["ratio_median"], table["ratio_std"]))
       title = f"\n {name} | {model}-frame | {table['num_images']} images"
-      if table["num_skipped"]:
-        title += f" ({table['num_skipped']} without valid pixels skipped)"
+      failed = len(table.get("fit_failures", ()))
+      if metric:
+        title += " each scaled by its own ground-plane fit, no median scaling"
+        if failed:
+          title += f" ({failed} where the fit failed excluded)"
+      if table["num_skipped"] - failed:
+        title += f" ({table['num_skipped'] - failed} without valid pixels skipped)"
       print(metrics.format_table(table["metrics"], ratio, title))
+      if metric:
+        print(format_metric_summary(table, args.camera_height))
+        base = results.get(name[:-len("/metric")], {}).get(model)
+        same = [e["median_abs_rel"] for e in acc.per_image if e.get("median_abs_rel") is not None]
+        table["median_abs_rel_same_images"] = float(np.mean(same)) if same else np.nan
+        if base is not None:
+          how = "median-scaled" if args.scale is None else f"scale {args.scale:g}"
+          print(f" Abs Rel {name[:-len('/metric')]} {model}-frame | {how} "
+                f"{base['metrics']['abs_rel']:.3f} (all images), "
+                f"{table['median_abs_rel_same_images']:.3f} (the {len(same)} fitted ones) | "
+                f"metric {table['metrics']['abs_rel']:.3f}")
       if args.output:
         metrics.dump_json(acc.to_json(),
                           os.path.join(args.output, f"{name.replace('/', '_')}_{model}.json"))

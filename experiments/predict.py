@@ -13,7 +13,17 @@ inputs are LANCZOS-resized to it and the disparity is resized back, bilinear
   as ``test_video.py`` does, and the script says so;
 * with ``--ply`` (needs ``--intrinsics``: a file with a 3×3 K, or
   ``fx,fy,cx,cy``, in pixels of the input frames) a coloured point cloud
-  ``<name>[_mf].ply``.
+  ``<name>[_mf].ply``;
+* with ``--camera_height METRES`` (needs ``--intrinsics``) the depth (and point
+  cloud) in metres: each frame and output is scaled by its own ground-plane fit
+  (``mono_vifi_jax.evaluation.metric_scale``, on the depth at the input size),
+  and the scales and fit quality are printed and written to ``scales.json``. A
+  frame where the fit fails is flagged there (``"metric": false``) and saved
+  unscaled, in the network's units.
+
+``--stream`` runs a sequence frame by frame (``evaluation.streaming``): each
+frame is encoded once and its features reused as it moves from next to centre
+to previous, with one frame of latency; the outputs are the same.
 
 For sequences (a folder with several frames, or a video) also ``demo.gif`` and
 ``demo.mp4`` (when OpenCV can encode it) of the input next to the single- and
@@ -39,8 +49,9 @@ from PIL import Image
 from tqdm import tqdm
 
 from mono_vifi_jax import visualize
+from mono_vifi_jax.evaluation import metric_scale, metrics
 from mono_vifi_jax.evaluation import predictor as predictor_lib
-from mono_vifi_jax.evaluation import protocols
+from mono_vifi_jax.evaluation import protocols, streaming
 from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -196,8 +207,13 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--height", type=int, help="network height (default: metadata)")
   p.add_argument("--width", type=int, help="network width (default: metadata)")
   p.add_argument("--batch_size", type=int, default=4)
+  p.add_argument("--stream", action="store_true",
+                 help="frame by frame, each frame encoded once (one frame of latency)")
   p.add_argument("--post_process", action="store_true", help="flip post-processing blend")
   p.add_argument("--scale", type=float, default=1.0, help="multiplies the saved depth")
+  p.add_argument("--camera_height", type=float, metavar="METRES",
+                 help="save metric depth: scale each frame by a ground-plane fit and this camera "
+                      "height (KITTI: 1.65); needs --intrinsics")
   p.add_argument("--ply", action="store_true", help="also write .ply point clouds")
   p.add_argument("--intrinsics", help="3x3 K file or fx,fy,cx,cy (pixels of the input)")
   p.add_argument("--max_depth_ply", type=float, help="drop points farther than this")
@@ -223,8 +239,25 @@ def _save_frame(out_dir: str, name: str, key: str, disp: np.ndarray, image: np.n
   return colour
 
 
+def fit_frame_scale(disp: np.ndarray, size: Tuple[int, int], K: np.ndarray,
+                    camera_height: float) -> metric_scale.MetricScale:
+  """The ground-plane scale of one output, fitted on the depth as ``_save_frame`` saves it.
+
+  Args:
+    disp: ``[h, w]`` sigmoid disparity at the network size.
+    size: ``(H, W)`` of the input frame.
+    K: ``[3, 3]`` pixel intrinsics of the input frame.
+    camera_height: metres.
+  """
+  depth = protocols.disp_to_depth(predictor_lib.to_size(disp, size))[1]
+  return metric_scale.scale_from_camera_height(depth, K, camera_height)
+
+
 def main(argv=None) -> Dict[str, Any]:
-  """Runs the prediction; returns ``{"frames": n, "ends": [...], "files": [...]}``."""
+  """Runs the prediction; returns ``{"frames": n, "ends": [...], "files": [...]}``.
+
+  With ``--camera_height`` also ``"scales"``: one record per frame and output.
+  """
   args = parse_args(argv)
   kind, files = list_inputs(args.input)
   K = None
@@ -232,6 +265,16 @@ def main(argv=None) -> Dict[str, Any]:
     if not args.intrinsics:
       raise InputError("--ply needs --intrinsics (a 3x3 K file or fx,fy,cx,cy)")
     K = read_intrinsics(args.intrinsics)
+  fit_K = None
+  if args.camera_height is not None:
+    if not args.camera_height > 0:
+      raise InputError(f"--camera_height must be a height > 0 in metres, got {args.camera_height}")
+    if not args.intrinsics:
+      raise InputError("--camera_height needs --intrinsics (a 3x3 K file or fx,fy,cx,cy)")
+    if args.scale != 1.0:
+      raise InputError(f"--scale {args.scale} and --camera_height exclude each other (the "
+                       "camera height sets each frame's scale)")
+    fit_K = read_intrinsics(args.intrinsics)
   predictor = Predictor(args.weights, model=args.model, height=args.height, width=args.width,
                         vfi_size=args.vfi_size, vfi_weights=args.vfi_weights,
                         batch_size=args.batch_size, post_process=args.post_process)
@@ -258,41 +301,89 @@ def main(argv=None) -> Dict[str, Any]:
     mp4 = visualize.Mp4Writer(os.path.join(args.output, "demo.mp4"), fps)
   ends: List[str] = []
   count = 0
+  scales: List[Dict[str, Any]] = []
+
+  def frame_scale(name: str, key: str, disp: np.ndarray, image: np.ndarray) -> float:
+    """``--scale``, or the frame's ground-plane scale (1 where the fit fails, flagged)."""
+    if fit_K is None:
+      return args.scale
+    fit = fit_frame_scale(disp, image.shape[:2], fit_K, args.camera_height)
+    out_name = f"{name}{SUFFIX[key]}_depth.npy"
+    scales.append({"name": name, "key": key, "output": out_name, "metric": fit.ok,
+                   **fit.to_dict()})
+    if fit.ok:
+      tqdm.write(f" {out_name}: scale {fit.scale:.4g} m/unit | inliers {fit.inlier_fraction:.0%}"
+                 f" | rms {fit.rms_residual:.3g} units | tilt {fit.tilt_deg:.1f} deg")
+    else:
+      tqdm.write(f" {out_name}: ground-plane fit failed, saved unscaled (network units, not "
+                 f"metres): {fit.reason}")
+    return fit.scale if fit.ok else 1.0
+
+  def write(name: str, image: np.ndarray, disps: Dict[str, np.ndarray]) -> None:
+    nonlocal count
+    colours = [_save_frame(args.output, name, key, disps[key], image,
+                           frame_scale(name, key, disps[key], image), K, args.max_depth_ply)
+               for key in predictor.outputs]
+    if sequence and not args.no_video:
+      axis = 0 if image.shape[1] >= 2 * image.shape[0] else 1
+      panel = visualize.panels([image] + colours, axis=axis)
+      mp4.write(panel)
+      scale = min(1.0, GIF_MAX_WIDTH / panel.shape[1])
+      if scale < 1.0:
+        panel = np.asarray(Image.fromarray(panel).resize(
+            (GIF_MAX_WIDTH, max(1, int(round(panel.shape[0] * scale)))), Image.BILINEAR))
+      gif.append(panel)
+    count += 1
+
+  def note_end(index: int, name: str) -> None:
+    if multi:
+      ends.append(name)
+      what = "the only frame" if not sequence else ("the first frame" if index == 0
+                                                    else "the last frame")
+      tqdm.write(f" {name}: {what} of the sequence; multi-frame depth uses the frame itself "
+                 "as both neighbours")
 
   def flush(batch):
-    nonlocal count
     trip = np.stack([np.stack([p[1], c[1], n[1]]) for _, _, c, p, n, _ in batch])
     out = predictor.predict(trip)
     for j, (_, name, (image, _), _, _, _) in enumerate(batch):
-      colours = [_save_frame(args.output, name, key, out[key][j], image, args.scale, K,
-                             args.max_depth_ply) for key in predictor.outputs]
-      if sequence and not args.no_video:
-        axis = 0 if image.shape[1] >= 2 * image.shape[0] else 1
-        panel = visualize.panels([image] + colours, axis=axis)
-        mp4.write(panel)
-        scale = min(1.0, GIF_MAX_WIDTH / panel.shape[1])
-        if scale < 1.0:
-          panel = np.asarray(Image.fromarray(panel).resize(
-              (GIF_MAX_WIDTH, max(1, int(round(panel.shape[0] * scale)))), Image.BILINEAR))
-        gif.append(panel)
-    count += len(batch)
+      write(name, image, {key: out[key][j] for key in predictor.outputs})
 
-  try:
+  def run_batched():
     batch = []
     for item in tqdm(with_neighbours(resized), desc="frames", unit="frame", file=sys.stderr):
       index, name, _, _, _, is_end = item
-      if is_end and multi:
-        ends.append(name)
-        what = "the only frame" if not sequence else ("the first frame" if index == 0
-                                                      else "the last frame")
-        tqdm.write(f" {name}: {what} of the sequence; multi-frame depth uses the frame itself "
-                   "as both neighbours")
+      if is_end:
+        note_end(index, name)
       batch.append(item)
       if len(batch) == predictor.batch_size:
         flush(batch)
         batch = []
     if batch:
       flush(batch)
+
+  def run_streamed():
+    # Frames enter one at a time; each output comes one frame later, in order.
+    stream = streaming.StreamingPredictor(predictor)
+    pending = collections.deque()
+
+    def emit(outputs):
+      for out in outputs:
+        name, image = pending.popleft()
+        if out.is_end:
+          note_end(out.index, name)
+        write(name, image, out.disps)
+
+    for name, (image, prepared) in tqdm(resized, desc="frames", unit="frame", file=sys.stderr):
+      pending.append((name, image))
+      emit(stream.push(prepared))
+    emit(stream.finish())
+
+  try:
+    if args.stream:
+      run_streamed()
+    else:
+      run_batched()
   finally:
     if mp4 is not None:
       mp4.close()
@@ -305,7 +396,21 @@ def main(argv=None) -> Dict[str, Any]:
     else:
       print(" OpenCV could not encode demo.mp4; wrote demo.gif only")
   print(f"-> {count} frames written to {args.output}")
-  return {"frames": count, "ends": ends, "files": written}
+  result = {"frames": count, "ends": ends, "files": written}
+  if fit_K is not None:
+    summary = {}
+    for key in predictor.outputs:
+      summary[key] = metric_scale.scale_statistics([s["scale"] for s in scales if s["key"] == key])
+      print(f" Metric scale of {key} (camera height {args.camera_height:g} m) | "
+            + metric_scale.format_statistics(summary[key]))
+    path = os.path.join(args.output, "scales.json")
+    metrics.dump_json({"camera_height": args.camera_height, "intrinsics": fit_K.tolist(),
+                       "failed_frames": "saved unscaled (network units), \"metric\": false",
+                       "summary": summary, "frames": scales}, path)
+    print(f"-> Wrote {path}")
+    written.append(path)
+    result["scales"] = scales
+  return result
 
 
 def cli(argv=None) -> int:

@@ -21,7 +21,7 @@ from mono_vifi_jax.data import kitti
 from mono_vifi_jax.data import synthetic
 from mono_vifi_jax.data.errors import DataError
 from mono_vifi_jax.evaluation import predictor as predictor_lib
-from mono_vifi_jax.evaluation import protocols
+from mono_vifi_jax.evaluation import protocols, streaming
 from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
 from mono_vifi_jax.mono_vifi import EMBT, Networks
 
@@ -276,6 +276,15 @@ def test_predict_script_on_a_video_and_an_image(tmp_path, weights_dir, predictor
   cap = cv2.VideoCapture(str(out / "demo.mp4"))
   assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 4
   cap.release()
+  # --stream: frame by frame, the same files.
+  streamed = tmp_path / "out_stream"
+  res_s = predict_script.main(["--weights", str(weights_dir), "--input", str(video), "--output",
+                               str(streamed), "--stream", "--no_video"])
+  assert res_s["frames"] == 4 and res_s["ends"] == res["ends"]
+  for i in range(4):
+    for suffix in ("", "_mf"):
+      name = f"frame_{i:06d}{suffix}_depth.npy"
+      np.testing.assert_allclose(np.load(streamed / name), np.load(out / name), rtol=1e-4)
 
   image = tmp_path / "one.jpg"
   Image.fromarray(rng.integers(0, 256, (40, 70, 3), dtype=np.uint8)).save(image)
@@ -283,6 +292,27 @@ def test_predict_script_on_a_video_and_an_image(tmp_path, weights_dir, predictor
                              str(tmp_path / "out_image"), "--batch_size", str(BATCH)])
   assert res["ends"] == ["one"] and res["files"] == []  # no GIF for a single image
   assert np.load(tmp_path / "out_image" / "one_depth.npy").shape == (40, 70)
+
+
+@pytest.mark.parametrize("post_process", [False, True])
+def test_streaming_equals_the_triplet_predictor(variables, rng, post_process):
+  p = Predictor(variables, model="both", height=H, width=W, batch_size=BATCH,
+                post_process=post_process, metadata={"backbone": "resnet18"})
+  frames = rng.integers(0, 256, (5, 50, 90, 3), dtype=np.uint8)
+  # Each frame's triplet as predict.py forms it: the ends are their own neighbours.
+  idx = [(0, 0, 0), (0, 1, 2), (1, 2, 3), (2, 3, 4), (4, 4, 4)]
+  want = p.predict([frames[list(t)] for t in idx])
+  outs = list(streaming.StreamingPredictor(p).run(iter(frames)))
+  assert [o.index for o in outs] == list(range(5))
+  assert [o.is_end for o in outs] == [True, False, False, False, True]
+  for key in ("disp", "disp_mf"):
+    np.testing.assert_allclose(np.stack([o.disps[key] for o in outs]), want[key], rtol=1e-4)
+  # A lone frame, and a stream that is reused after finish().
+  stream = streaming.StreamingPredictor(p)
+  assert stream.push(frames[0]) == []
+  (lone,) = stream.finish()
+  np.testing.assert_allclose(lone.disps["disp_mf"], want["disp_mf"][0], rtol=1e-4)
+  assert stream.push(frames[1]) == [] and len(stream.push(frames[2])) == 1
 
 
 def test_with_neighbours_rule():
