@@ -146,9 +146,12 @@ class TestSetEvaluator:
   evaluating several models costs only their forward passes.
   """
 
-  def __init__(self, config, workdir: str, protocol: Optional[str] = None):
+  def __init__(self, config, workdir: str, protocol: Optional[str] = None,
+               split: Optional[data_pipeline.FrameSplit] = None):
+    """Reads the test split (``config.dataset.test_split``, or ``split`` when already open)."""
     self.config = config
-    split = trainer.open_dataset(config, workdir, config.dataset.test_split)
+    if split is None:
+      split = trainer.open_dataset(config, workdir, config.dataset.test_split)
     if split.depth_shape is None:
       raise ValueError(f"the test split of {config.dataset.name!r} has no ground-truth depth")
     self.protocol = protocol or ("synthetic" if config.dataset.name == "synthetic" else "folder")
@@ -188,11 +191,13 @@ def test_set_evaluator(config, workdir: str) -> Optional[TestSetEvaluator]:
       print(f"{store}: no {split!r} split, so the run ends without an evaluation (build the store "
             f"with --split train=SEQ,... --split {split}=SEQ,... to hold sequences out)", flush=True)
       return None
-    if data_pipeline.open_split(store, split).depth_shape is None:
+    opened = data_pipeline.open_split(store, split)
+    if opened.depth_shape is None:
       print(f"{store}: the {split!r} split has no depth, so the run ends without an evaluation",
             flush=True)
       return None
-  elif name != "synthetic":
+    return TestSetEvaluator(config, workdir, split=opened)
+  if name != "synthetic":
     return None
   return TestSetEvaluator(config, workdir)
 

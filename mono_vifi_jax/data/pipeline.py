@@ -439,13 +439,18 @@ def triplets_from_sequences(sequence: Sequence, frame_index: Sequence) -> np.nda
   return np.array(out, np.int64).reshape(-1, 3)
 
 
-def store_splits(store_dir: PathLike) -> List[str]:
-  """The names of a frame store's splits, sorted."""
+def _store_builder(store_dir: PathLike):
+  """The TFDS builder of a frame store's directory, or ``DataError`` naming it."""
   store_dir = pathlib.Path(store_dir)
   if not (store_dir / "dataset_info.json").is_file():
     raise DataError(store_dir, "not a frame store (no dataset_info.json)",
                     "Pass the directory that experiments/build_dataset.py printed")
-  return sorted(tfds.builder_from_directory(os.fspath(store_dir)).info.splits)
+  return tfds.builder_from_directory(os.fspath(store_dir))
+
+
+def store_splits(store_dir: PathLike) -> List[str]:
+  """The names of a frame store's splits, sorted."""
+  return sorted(_store_builder(store_dir).info.splits)
 
 
 def open_split(store_dir: PathLike, split: str) -> FrameSplit:
@@ -464,10 +469,7 @@ def open_split(store_dir: PathLike, split: str) -> FrameSplit:
     the ``FrameSplit`` (reads through ``tfds`` ArrayRecord data sources).
   """
   store_dir = pathlib.Path(store_dir)
-  if not (store_dir / "dataset_info.json").is_file():
-    raise DataError(store_dir, "not a frame store (no dataset_info.json)",
-                    "Pass the directory that build_store returned")
-  builder = tfds.builder_from_directory(os.fspath(store_dir))
+  builder = _store_builder(store_dir)
   if split not in builder.info.splits:
     raise DataError(store_dir, f"no split {split!r} (has {sorted(builder.info.splits)})",
                     "Pick one of the splits the store was built with")
