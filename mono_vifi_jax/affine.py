@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mono_vifi_jax import warp
+from mono_vifi_jax import intrinsics, warp
 
 Array = jax.Array
 
@@ -158,10 +158,7 @@ def rectification_matrix(K3: np.ndarray, ratio: np.ndarray, angle_deg: np.ndarra
   b = ratio.shape[0]
   K3 = np.broadcast_to(np.asarray(K3, np.float32)[..., :3, :3], (b, 3, 3))
   if inv_K is None:
-    K4 = np.zeros((b, 4, 4), np.float32)
-    K4[:, :3, :3] = K3
-    K4[:, 3, 3] = 1.0
-    inv_K = np.linalg.pinv(K4)
+    inv_K = intrinsics.inverse_4x4(K3)
   inv_K3 = np.broadcast_to(np.asarray(inv_K, np.float32)[..., :3, :3], (b, 3, 3))
   a = np.pi / 180 * np.asarray(angle_deg, np.float64).reshape(-1)
   zero, one = np.zeros_like(a), np.ones_like(a)

@@ -23,7 +23,6 @@ checks under ``jax.enable_x64``); integer inputs are promoted to float32.
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mono_vifi_jax import warp
 
@@ -144,43 +143,6 @@ def transformation_from_parameters(axisangle: Array, translation: Array,
   if invert:
     return _matmul(jnp.swapaxes(rot, -1, -2), translation_matrix(-t))
   return _matmul(translation_matrix(t), rot)
-
-
-def scale_intrinsics(k_normalised: Array, height: int, width: int) -> Array:
-  """Scales normalised intrinsics to pixel units of a ``height x width`` image.
-
-  Row 0 (fx, 0, cx) is multiplied by ``width`` and row 1 (0, fy, cy) by
-  ``height``, as the data pipeline does (by W and H, not W - 1 and H - 1, even
-  though ``project_to_grid`` normalises by W - 1 and H - 1).
-
-  Args:
-    k_normalised: ``[..., 4, 4]`` or ``[..., 3, 3]`` intrinsics with focal
-      lengths and principal point as fractions of the image size.
-    height: image height in pixels.
-    width: image width in pixels.
-
-  Returns:
-    Same shape, in pixels.
-  """
-  k = _float(k_normalised)
-  k = k.at[..., 0, :].multiply(width)
-  return k.at[..., 1, :].multiply(height)
-
-
-def inv_intrinsics(k: Array) -> Array:
-  """Pseudo-inverse of (batched) intrinsics, jit-able: ``[..., N, N] -> [..., N, N]``.
-
-  The official pipeline uses ``np.linalg.pinv`` of the float32 matrix; this is the
-  same computation in JAX (agreement ~1e-7 relative). For bit parity in a host
-  data pipeline use ``inv_intrinsics_np``.
-  """
-  return jnp.linalg.pinv(_float(k))
-
-
-def inv_intrinsics_np(k) -> np.ndarray:
-  """Host-side ``np.linalg.pinv`` of the float32 intrinsics, exactly as the
-  official data pipeline computes ``inv_K``. ``[..., N, N] -> [..., N, N]`` float32."""
-  return np.linalg.pinv(np.asarray(k, np.float32)).astype(np.float32)
 
 
 def _as_4x4(m: Array) -> Array:

@@ -35,7 +35,7 @@ from typing import Any, Dict, Mapping, Tuple
 import jax
 import jax.numpy as jnp
 
-from mono_vifi_jax import affine, geometry, losses, xla_options
+from mono_vifi_jax import affine, geometry, intrinsics, losses, xla_options
 from mono_vifi_jax.models import backbones
 from mono_vifi_jax.models import ifrnet
 from mono_vifi_jax.models import layers
@@ -132,17 +132,6 @@ def rbg_key(rng: Array) -> Array:
   bits = jnp.ravel(jax.random.key_data(rng)).astype(jnp.uint32)[-2:]
   return jax.random.wrap_key_data(jnp.concatenate([bits, bits ^ jnp.uint32(0x9E3779B9)]),
                                   impl="rbg")
-
-
-def intrinsics_4x4(k3: Array) -> Tuple[Array, Array]:
-  """``[B, 3, 3]`` pixel intrinsics -> (K, K⁻¹) as ``[B, 4, 4]`` (pinv, as the reference).
-
-  On the device; batches from ``data.pipeline`` carry numpy's ``inv_K``, which
-  ``compute_losses`` prefers (bit-equal to the reference's).
-  """
-  b = k3.shape[0]
-  k = jnp.tile(jnp.eye(4, dtype=jnp.float32), (b, 1, 1)).at[:, :3, :3].set(k3.astype(jnp.float32))
-  return k, jnp.linalg.pinv(k)
 
 
 BN_MOMENTUM = 0.1  # PyTorch's default, used by every BatchNorm here.
@@ -282,7 +271,7 @@ def _call_index(calls, names):
 
 def _intrinsics(batch: Batch) -> Tuple[Array, Array]:
   """(K, K⁻¹) ``[B, 4, 4]``: the batch's host ``inv_K`` when given (numpy's pinv, as the reference)."""
-  k, inv_k = intrinsics_4x4(batch["K"])
+  k, inv_k = intrinsics.device_4x4(batch["K"])
   if "inv_K" in batch:
     inv_k = batch["inv_K"].astype(jnp.float32)
   return k, inv_k

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from mono_vifi_jax import intrinsics
 from mono_vifi_jax.data import kitti, pipeline
 from mono_vifi_jax.data.errors import DataError
 
@@ -56,7 +57,7 @@ def test_build_and_read(tmp_path, raw):
       np.testing.assert_array_equal(ex["K"], kitti.KITTI_K_NORM)
       assert ex["depth"].shape == (0, 0)
   # The official 640x192 pixel intrinsics (docs/conventions.md §8).
-  np.testing.assert_allclose(pipeline.pixel_intrinsics(kitti.KITTI_K_NORM, 192, 640),
+  np.testing.assert_allclose(intrinsics.to_pixels(kitti.KITTI_K_NORM, 192, 640),
                              [[371.2, 0, 320], [0, 368.64, 96], [0, 0, 1]], rtol=1e-7)
   # Building again reuses the store.
   assert kitti.build_kitti(raw, tmp_path / "store", {"train": train}) == store

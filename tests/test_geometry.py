@@ -154,20 +154,6 @@ def test_transform_order_and_inverse():
   np.testing.assert_allclose(inv @ fwd, np.eye(4), atol=1e-6)
 
 
-def test_scale_intrinsics_and_inverse():
-  k = np.asarray(geo.scale_intrinsics(jnp.asarray(K_KITTI)[None], 192, 640))[0]
-  np.testing.assert_allclose(k[0], [0.58 * 640, 0, 320, 0], rtol=1e-6)
-  np.testing.assert_allclose(k[1], [0, 1.92 * 192, 96, 0], rtol=1e-6)
-  np.testing.assert_array_equal(k[2:], K_KITTI[2:])
-  k3 = geo.scale_intrinsics(jnp.asarray(K_KITTI[:3, :3]), 192, 640)
-  np.testing.assert_allclose(k3, k[:3, :3], rtol=1e-7)
-  inv_np = geo.inv_intrinsics_np(k)
-  np.testing.assert_array_equal(inv_np, np.linalg.pinv(k.astype(np.float32)))
-  inv_j = np.asarray(geo.inv_intrinsics(jnp.asarray(k)[None]))[0]
-  np.testing.assert_allclose(inv_j, inv_np, rtol=1e-5, atol=1e-7)
-  np.testing.assert_allclose(inv_j @ k, np.eye(4), atol=1e-5)
-
-
 def _toy_camera(h=4, w=5):
   """f = 10 px, principal point (2, 1.5), as [1, 4, 4] K and inverse."""
   k = np.array([[10, 0, 2, 0], [0, 10, 1.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)[None]

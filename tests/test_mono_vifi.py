@@ -26,8 +26,7 @@ import numpy as np
 import pytest
 
 import step_fixtures as sf
-from mono_vifi_jax import affine, geometry, losses, mono_vifi
-from mono_vifi_jax.data import pipeline
+from mono_vifi_jax import affine, geometry, intrinsics, losses, mono_vifi
 
 TARGETS = ("0", "nt", "pt")
 TERM_TOL = 1e-5
@@ -357,7 +356,7 @@ def test_jit_matches_no_jit(eval_no_affine):
 def test_intrinsics_inverse_is_numpy_pinv():
   """compute_losses builds K⁻¹ with jnp's pinv; the dataset's inv_K is numpy's."""
   k3 = sf.batch()["K"]
-  k, inv_k = mono_vifi.intrinsics_4x4(jnp.asarray(k3))
+  k, inv_k = intrinsics.device_4x4(jnp.asarray(k3))
   want = np.tile(np.eye(4, dtype=np.float32), (k3.shape[0], 1, 1))
   want[:, :3, :3] = k3
   np.testing.assert_array_equal(k, want)
@@ -372,7 +371,7 @@ def test_batch_inv_k_is_used_when_given():
   base = {k: jnp.asarray(v) for k, v in sf.batch().items()}
   fn = jax.jit(lambda b: mono_vifi.compute_losses(params, stats, vfi, b, sf.loss_key(),
                                                   nets=sf.nets(), use_affine=False)[0])
-  exact = np.stack([pipeline.inverse_intrinsics(k) for k in sf.batch()["K"]])
+  exact = intrinsics.inverse_4x4(sf.batch()["K"])
   loss_np = fn(dict(base, inv_K=jnp.asarray(exact)))
   scaled = exact.copy()
   scaled[:, :2, :3] *= 1.2  # a different back-projection: another loss

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image, ImageEnhance
 
-from mono_vifi_jax import affine
+from mono_vifi_jax import affine, intrinsics
 from mono_vifi_jax.data import augment, folder, pipeline
 from mono_vifi_jax.data.errors import DataError
 
@@ -329,7 +329,7 @@ def test_reads_synthetic_store(tmp_path):
   ex = ds[int(sp.triplets[0][1])]
   img_h, img_w = ex["image"].shape[:2]
   # Pixel K at the store size from the normalised K the pipeline reads.
-  np.testing.assert_allclose(pipeline.pixel_intrinsics(sp.source[int(sp.triplets[0][1])]["K"],
+  np.testing.assert_allclose(intrinsics.to_pixels(sp.source[int(sp.triplets[0][1])]["K"],
                                                        img_h, img_w), ex["K"], rtol=1e-6)
   with _pipe(sp) as p:
     b = p.batch(0)

@@ -4,8 +4,7 @@ from typing import Dict
 
 import numpy as np
 
-from mono_vifi_jax import affine
-from mono_vifi_jax.data import pipeline
+from mono_vifi_jax import affine, intrinsics
 
 
 def random_batch(height: int, width: int, batch_size: int, seed: int = 0) -> Dict[str, np.ndarray]:
@@ -23,6 +22,6 @@ def random_batch(height: int, width: int, batch_size: int, seed: int = 0) -> Dic
                (batch_size, 1, 1))
   entries = affine.host_affine_entries(affine.sample_affine_params(rng, batch_size, h, w), k3, h, w)
   aug = np.clip(frames * 1.1 - 0.02, 0.0, 1.0).astype(np.float32)
-  inv_k = np.stack([pipeline.inverse_intrinsics(k) for k in k3])
+  inv_k = intrinsics.inverse_4x4(k3)
   return dict(frames=frames, frames_aug=aug, frames_affine=frames[:, :, ::-1].copy(),
               frame_affine_aug=aug[:, 1, ::-1].copy(), K=k3, inv_K=inv_k, **entries)

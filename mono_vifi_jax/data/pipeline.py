@@ -35,7 +35,7 @@ Keys, with B the per-host batch size and H×W the network input size:
   (``color_aug``); equal to ``frames`` where ``color_aug`` is False.
 * ``K``: float32 ``[B, 3, 3]`` pixel intrinsics at H×W of the centre frame.
 * ``inv_K``: float32 ``[B, 4, 4]``, ``np.linalg.pinv`` of ``[[K, 0], [0, 1]]``
-  (``inverse_intrinsics``, as the reference dataset's ``inv_K``).
+  (``intrinsics.inverse_4x4``, as the reference dataset's ``inv_K``).
 * ``flip``, ``color_aug``: bool ``[B]``, the two coin flips of each sample
   (the flip mirrors every native frame; K is unchanged, as in the reference).
 * ``index``: int32 ``[B]`` triplet index of each sample in the split.
@@ -103,6 +103,7 @@ import tensorflow_datasets as tfds
 from tqdm import tqdm
 
 from mono_vifi_jax import affine as _affine
+from mono_vifi_jax import intrinsics
 from mono_vifi_jax.data import augment
 from mono_vifi_jax.data.errors import DataError
 
@@ -514,27 +515,6 @@ def check_size(height: int, width: int) -> None:
                       f"{SIZE_MULTIPLE}", "Use e.g. 640x192, 1024x320 or 512x192")
 
 
-def pixel_intrinsics(K_norm: np.ndarray, height: int, width: int) -> np.ndarray:
-  """``[..., 3, 3]`` normalised K → pixel K at H×W (row 0 × W, row 1 × H, float32)."""
-  K = np.array(K_norm, np.float32, copy=True)
-  K[..., 0, :] *= np.float32(width)
-  K[..., 1, :] *= np.float32(height)
-  return K
-
-
-def inverse_intrinsics(K: np.ndarray) -> np.ndarray:
-  """``[3, 3]`` pixel K → ``[4, 4]`` K⁻¹ as the official dataset computes it.
-
-  ``np.linalg.pinv`` of the float32 4×4 ``[[K, 0], [0, 1]]``; the device's
-  pinv differs from it by ~2e-7, which moves the photometric terms by ~1e-5.
-  """
-  k4 = np.eye(4, dtype=np.float32)
-  k4[:3, :3] = K
-  if not np.all(np.isfinite(k4)):  # a split without intrinsics: K and K⁻¹ are NaN
-    return np.full((4, 4), np.nan, np.float32)
-  return np.linalg.pinv(k4).astype(np.float32)
-
-
 def _read(split: FrameSplit, i: int) -> Dict[str, np.ndarray]:
   try:
     ex = split.source[int(i)]
@@ -686,7 +666,7 @@ def sample_from_draws(split: FrameSplit, t: int, draws: SampleDraws, *, height: 
   else:
     jittered = to_jitter
 
-  K = pixel_intrinsics(np.asarray(exs[1]["K"], np.float32), height, width)
+  K = intrinsics.to_pixels(np.asarray(exs[1]["K"], np.float32), height, width)
   if use_affine and not np.all(np.isfinite(K)):
     raise DataError(f"{split.name} sample {t}", "the frame has no intrinsics (K is not finite), "
                     "which the affine augmentation needs", "Train on a split with intrinsics "
@@ -695,7 +675,7 @@ def sample_from_draws(split: FrameSplit, t: int, draws: SampleDraws, *, height: 
       "frames": np.stack([augment.to_float(f) for f in frames]),
       "frames_aug": np.stack([augment.to_float(f) for f in jittered[:3]]),
       "K": K,
-      "inv_K": inverse_intrinsics(K),
+      "inv_K": intrinsics.inverse_4x4(K),
       "flip": np.bool_(draws.flip),
       "color_aug": np.bool_(draws.color_aug),
       "index": np.int32(t),
@@ -724,7 +704,7 @@ def eval_sample(split: FrameSplit, t: int, *, height: int, width: int) -> Batch:
             for ex in exs]
   out = {
       "frames": np.stack([augment.to_float(f) for f in frames]),
-      "K": pixel_intrinsics(np.asarray(exs[1]["K"], np.float32), height, width),
+      "K": intrinsics.to_pixels(np.asarray(exs[1]["K"], np.float32), height, width),
       "index": np.int32(t),
   }
   if split.has_depth:
