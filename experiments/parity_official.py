@@ -44,11 +44,12 @@ from torch import nn
 from mono_vifi_jax import convert, pretrained_io, weights
 from mono_vifi_jax.models.depth_decoder import DepthDecoder
 from mono_vifi_jax.models.fusion import FusionModule
+from mono_vifi_jax.models import ifrnet
 from mono_vifi_jax.models.ifrnet import IFRNet
 from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
 from mono_vifi_jax.models.resnet import ResNetEncoder
 
-EMBT = 0.5
+EMBT = ifrnet.EMBT  # the interpolated frame is the temporal middle
 
 # --------------------------------------------------------------------------- shims
 

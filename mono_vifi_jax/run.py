@@ -117,14 +117,8 @@ def finished_run(config: ml_collections.ConfigDict, workdir: str) -> Optional[Di
 def variables_from_state(state, vfi: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
   """``{network: variables}`` of a train state (host arrays), optionally with the teacher."""
   host = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
-  out = {}
-  for name, params in host["params"].items():
-    out[name] = {"params": params}
-    if name in host["batch_stats"]:
-      out[name]["batch_stats"] = host["batch_stats"][name]
-  if vfi is not None:
-    out["vfi"] = jax.device_get(vfi)
-  return out
+  return predictor_lib.variables_from_state(host["params"], host["batch_stats"],
+                                            None if vfi is None else jax.device_get(vfi))
 
 
 def export_weights(workdir: str, variables: Mapping[str, Any], config) -> str:

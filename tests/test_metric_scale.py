@@ -6,29 +6,19 @@ returns the disparity of the synthetic ground truth (times a known factor), so
 seconds at 64×192.
 """
 
-import importlib.util
 import json
 import math
-import pathlib
 
 import numpy as np
 import pytest
 from PIL import Image
 
+import experiment_scripts
 from mono_vifi_jax.data import synthetic
 from mono_vifi_jax.evaluation import metric_scale, protocols
 
 H, W = 64, 192
 CAMERA_HEIGHT = synthetic.SceneConfig().camera_height  # 1.65 m
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _load_script(name):
-  path = ROOT / "experiments" / f"{name}.py"
-  spec = importlib.util.spec_from_file_location(f"_script_{name}_metric", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
 
 
 def _plane_points(rng, normal, distance, n, noise):
@@ -193,7 +183,7 @@ def sequence():
 
 
 def test_evaluate_with_camera_height(sequence, monkeypatch, tmp_path, capsys):
-  evaluate_script = _load_script("evaluate")
+  evaluate_script = experiment_scripts.load("evaluate")
   seq, table = sequence
   monkeypatch.setattr(evaluate_script, "Predictor", lambda *a, **kw: _Oracle(table, **kw))
   summary = evaluate_script.main(["--weights", "oracle", "--dataset", "synthetic",
@@ -230,7 +220,7 @@ def test_evaluate_with_camera_height(sequence, monkeypatch, tmp_path, capsys):
 
 
 def test_predict_with_camera_height(sequence, monkeypatch, tmp_path, capsys):
-  predict_script = _load_script("predict")
+  predict_script = experiment_scripts.load("predict")
   seq, table = sequence
   monkeypatch.setattr(predict_script, "Predictor", lambda *a, **kw: _Oracle(table, **kw))
   frames = tmp_path / "frames"

@@ -4,10 +4,8 @@ Network size 64×192 and batch 2 everywhere, so each predict function compiles
 once for the whole file (with XLA's optimisations off: compile time dominates).
 """
 
-import importlib.util
 import json
 import os
-import pathlib
 
 import cv2
 import jax
@@ -16,6 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import experiment_scripts
 from mono_vifi_jax import pretrained_io, visualize
 from mono_vifi_jax.data import kitti
 from mono_vifi_jax.data import synthetic
@@ -28,19 +27,10 @@ from mono_vifi_jax.mono_vifi import EMBT, Networks
 H, W = 64, 192
 BATCH = 2
 NETWORKS = ("encoder", "depth", "depth_mf", "fusion_module", "vfi")
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def _load_script(name):
-  path = ROOT / "experiments" / f"{name}.py"
-  spec = importlib.util.spec_from_file_location(f"_script_{name}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
-
-
-predict_script = _load_script("predict")
-evaluate_script = _load_script("evaluate")
+predict_script = experiment_scripts.load("predict")
+evaluate_script = experiment_scripts.load("evaluate")
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -158,6 +158,23 @@ def variables_from_state(params: Mapping[str, Any], batch_stats: Mapping[str, An
   return out
 
 
+def multi_frame_disparity(variables: Mapping[str, Any], prev: jax.Array, nxt: jax.Array,
+                          f_prev, f_centre, f_next, *, nets: Networks) -> jax.Array:
+  """The multi-frame model after its encoder: ``[n, h, w]`` sigmoid disparity.
+
+  IFRNet's flow-only path on the neighbours ``prev``, ``nxt`` (``[n, h, w, 3]``,
+  t = ½) gives the flows centre→prev, centre→next and the merge mask; the
+  fusion module aligns and blends the neighbours' features ``f_prev``,
+  ``f_next`` with them onto the centre's ``f_centre``; ``depth_mf`` decodes.
+  """
+  embt = jnp.full((prev.shape[0], 1, 1, 1), EMBT, jnp.float32)
+  flow_prev, flow_next, mask = nets.vfi.apply(variables["vfi"], prev, nxt, embt,
+                                              method=nets.vfi.flows)
+  fused = nets.fusion_module.apply(variables["fusion_module"], f_prev, f_centre, f_next,
+                                   flow_prev, flow_next, mask)
+  return nets.depth_mf.apply(variables["depth_mf"], fused)[..., 0]
+
+
 @xla_options.jit(static_argnames=("nets", "single", "multi", "post_process"))
 def forward(variables: Mapping[str, Any], frames: jax.Array, *, nets: Networks, single: bool,
             multi: bool, post_process: bool = False) -> Dict[str, jax.Array]:
@@ -195,12 +212,8 @@ def forward(variables: Mapping[str, Any], frames: jax.Array, *, nets: Networks, 
     # frames equals three separate calls.
     feats = encode(jnp.concatenate([prev, centre, nxt], axis=0), mf_encoder)
     f_prev, f_centre, f_next = ([f[i * b:(i + 1) * b] for f in feats] for i in range(3))
-    embt = jnp.full((b, 1, 1, 1), EMBT, jnp.float32)
-    flow_prev, flow_next, mask = nets.vfi.apply(variables["vfi"], prev, nxt, embt,
-                                                method=nets.vfi.flows)
-    fused = nets.fusion_module.apply(variables["fusion_module"], f_prev, f_centre, f_next,
-                                     flow_prev, flow_next, mask)
-    out["disp_mf"] = nets.depth_mf.apply(variables["depth_mf"], fused)[..., 0]
+    out["disp_mf"] = multi_frame_disparity(variables, prev, nxt, f_prev, f_centre, f_next,
+                                           nets=nets)
   if single:
     if not multi or mf_encoder != "encoder":
       f_centre = encode(centre)

@@ -34,8 +34,9 @@ import numpy as np
 
 from mono_vifi_jax import xla_options
 from mono_vifi_jax.evaluation import protocols
+from mono_vifi_jax.evaluation import predictor as predictor_lib
 from mono_vifi_jax.evaluation.predictor import Predictor
-from mono_vifi_jax.mono_vifi import EMBT, Networks
+from mono_vifi_jax.mono_vifi import Networks
 
 
 class Frame(NamedTuple):
@@ -77,12 +78,8 @@ def decode(variables: Mapping[str, Any], prev: jax.Array, nxt: jax.Array, f_prev
   """
   out = {}
   if multi:
-    embt = jnp.full((prev.shape[0], 1, 1, 1), EMBT, jnp.float32)
-    flow_prev, flow_next, mask = nets.vfi.apply(variables["vfi"], prev, nxt, embt,
-                                                method=nets.vfi.flows)
-    fused = nets.fusion_module.apply(variables["fusion_module"], f_prev, f_centre, f_next,
-                                     flow_prev, flow_next, mask)
-    out["disp_mf"] = nets.depth_mf.apply(variables["depth_mf"], fused)[..., 0]
+    out["disp_mf"] = predictor_lib.multi_frame_disparity(variables, prev, nxt, f_prev, f_centre,
+                                                         f_next, nets=nets)
   if single:
     out["disp"] = nets.depth.apply(variables["depth"], f_single)[..., 0]
   if post_process:
