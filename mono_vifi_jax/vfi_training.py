@@ -34,6 +34,7 @@ import json
 import math
 import os
 import shutil
+import types
 from typing import Any, Callable, Dict, Iterator, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import cv2
@@ -44,7 +45,7 @@ import numpy as np
 import optax
 
 from mono_vifi_jax import checkpoint, metric_writer, pretrained_io, vfi_losses, xla_options
-from mono_vifi_jax.data import pipeline
+from mono_vifi_jax.data import pipeline, synthetic
 from mono_vifi_jax.models import ifrnet
 
 Array = jax.Array
@@ -252,6 +253,42 @@ class TripletReader:
   def triplet(self, t: int) -> np.ndarray:
     """uint8 ``[3, H, W, 3]``: frames (prev, centre, next) of triplet ``t``."""
     return np.stack([self.frame(i) for i in self.split.triplets[int(t)]])
+
+
+class SyntheticMidframes:
+  """Triplets ``(frame t, the exact frame at t + gap/2, frame t + gap)`` of the synthetic world.
+
+  A real video holds the middle frame only for even gaps: the teacher is
+  trained and scored on ``(t − 1, t, t + 1)``, a 2-frame gap. Mono-ViFI uses it
+  at the 1-frame gap, for the virtual frames t ± ½ between real neighbours,
+  which only the synthetic world can render exactly. Frames are rendered at
+  ``height × width`` (no resize). Stands in for a ``TripletReader`` in
+  ``evaluate_psnr``.
+
+  Args:
+    seeds: world seeds (``synthetic_tfds.TEST_SEED_OFFSET + i``: the test worlds).
+    frames: start frames ``t = 0 .. frames − 1`` per world.
+    gap: frames between the two neighbours (1 or 2).
+    height, width: image size.
+  """
+
+  def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int):
+    if gap <= 0:
+      raise ValueError(f"gap must be positive, got {gap}")
+    self.gap, self.height, self.width = float(gap), int(height), int(width)
+    self._scenes = [synthetic.make_scene(int(s)) for s in seeds]
+    self._starts = [(i, t) for i in range(len(self._scenes)) for t in range(int(frames))]
+    self.split = types.SimpleNamespace(name=f"synthetic worlds {list(seeds)} at a {gap:g}-frame gap")
+
+  def __len__(self) -> int:
+    return len(self._starts)
+
+  def triplet(self, t: int) -> np.ndarray:
+    """uint8 ``[3, H, W, 3]``: frames (t, t + gap/2, t + gap) of sample ``t``'s world."""
+    scene_index, start = self._starts[int(t)]
+    scene = self._scenes[scene_index]
+    return np.stack([synthetic.render_frame(scene, start + k * self.gap / 2, self.height,
+                                            self.width)["image"] for k in range(3)])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 from torch_ref import torch
 
+import experiment_scripts
+
 from mono_vifi_jax import metric_writer, pretrained_io, vfi_training as vt
-from mono_vifi_jax.data import pipeline, synthetic_tfds
+from mono_vifi_jax.data import pipeline, synthetic, synthetic_tfds
 from mono_vifi_jax.models import ifrnet
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "vfi.py"
@@ -267,6 +269,27 @@ def test_train_vfi_resumes_exactly_and_writes_weights(tiny_root, tmp_path):
   longer = tiny_config(tiny_root)
   longer.total_steps = 6  # a longer run is not finished
   assert vt.finished_run(str(tmp_path / "full"), longer) is None
+
+
+def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(capsys):
+  seed = synthetic_tfds.TEST_SEED_OFFSET
+  reader = vt.SyntheticMidframes([seed], 3, 1, 48, 160)
+  assert len(reader) == 3
+  scene = synthetic.make_scene(seed)
+  for k, t in enumerate((2.0, 2.5, 3.0)):  # sample 2: frames 2, 2.5 and 3
+    np.testing.assert_array_equal(reader.triplet(2)[k],
+                                  synthetic.render_frame(scene, t, 48, 160)["image"])
+  tool = experiment_scripts.load("evaluate_teacher")
+  res = tool.main(["--random_init", "--vfi_size", "small", "--height", "48", "--width", "160",
+                   "--worlds", "1", "--frames", "2", "--batch_size", "2"])
+  assert [r["gap"] for r in res["rows"]] == [1.0, 2.0]
+  for r in res["rows"]:
+    assert r["num_samples"] == 2 and np.isfinite(r["psnr"])
+    assert r["gain"] == pytest.approx(r["psnr"] - r["psnr_average_baseline"])
+  # Half the motion: the neighbours' average is closer to the middle frame at the 1-frame gap.
+  assert res["rows"][0]["psnr_average_baseline"] > res["rows"][1]["psnr_average_baseline"]
+  assert "IFRNet-small at 160x48" in capsys.readouterr().out
+  assert tool.cli(["--random_init", "--vfi_weights", "x"]) == 2
 
 
 @pytest.mark.parametrize("variant, size, hw, crop, dataset", [
