@@ -15,8 +15,9 @@ from the MR run's ``<workdir>/weights``. All of them: IFRNet-L teacher
 encoder, affine augmentation, lamda 0.2. Run::
 
   python experiments/train.py --config configs/depth.py:LiteMono_KITTI_MR \\
-      --config.dataset.store_dir=STORE --config.vfi_weights=VFI_L_DIR \\
-      --config.eval_vfi_weights=VFI_S_DIR --config.init_weights=IMAGENET_DIR --workdir runs/lm_mr
+      --config.data.store_dir=STORE --config.teacher.weights=VFI_L_DIR \\
+      --config.teacher.eval_weights=VFI_S_DIR --config.model.init_weights=IMAGENET_DIR \\
+      --workdir runs/lm_mr
 """
 
 import ml_collections
@@ -52,7 +53,7 @@ def get_config(arg: str = "ResNet18_KITTI_MR") -> ml_collections.ConfigDict:
   backbone, data = arg.split("_", 1)
   c = common.base_config()
   c.name = arg
-  c.backbone = BACKBONE_NAMES[backbone]
-  c.dataset.name, c.height, c.width, c.lr = DATA[data]
-  c.batch_size, c.num_epochs, c.decay_epochs = SCHEDULES[(backbone, data)]
+  c.model.backbone = BACKBONE_NAMES[backbone]
+  c.data.name, c.data.height, c.data.width, c.optim.lr = DATA[data]
+  c.data.batch_size, c.optim.num_epochs, c.optim.decay_epochs = SCHEDULES[(backbone, data)]
   return c

@@ -3,10 +3,10 @@
   python experiments/build_dataset.py folder --raw_dir /my/videos --data_dir /my/stores \
       --split train=seq1,seq2 --split test=seq3
   python experiments/train.py --config configs/folder.py:scratch \
-      --config.dataset.store_dir=<printed store dir> --workdir runs/mine
+      --config.data.store_dir=<printed store dir> --workdir runs/mine
 
 ``configs/folder.py`` is the KITTI MR recipe at 640×192 (ImageNet-initialised
-encoders, a teacher given by ``--config.vfi_weights``). ``configs/folder.py:scratch``
+encoders, a teacher given by ``--config.teacher.weights``). ``configs/folder.py:scratch``
 is the built-in demo's from-scratch recipe (``common.from_scratch``): it
 pre-trains its own teacher on the store's train split, warms up and trains, at
 64×192 with batch 2 for a CPU. Change ``height``/``width`` to your footage's
@@ -26,13 +26,13 @@ def get_config(arg=None):
                      "configs/folder.py:scratch")
   c = common.base_config()
   c.name = "folder" if not variant else f"folder_{variant}"
-  c.dataset.name = "folder"
+  c.data.name = "folder"
   if variant == "scratch":
-    c.height, c.width = 64, 192
-    c.batch_size = 2
+    c.data.height, c.data.width = 64, 192
+    c.data.batch_size = 2
     return common.from_scratch(c)
-  c.height, c.width = 192, 640
-  c.batch_size = 8
-  c.num_epochs = 20
-  c.decay_epochs = (15,)
+  c.data.height, c.data.width = 192, 640
+  c.data.batch_size = 8
+  c.optim.num_epochs = 20
+  c.optim.decay_epochs = (15,)
   return c

@@ -23,10 +23,10 @@ def get_config(arg=None):
   del arg
   c = common.base_config()
   c.name = "synthetic_demo"
-  c.dataset.name = "synthetic"
-  c.dataset.synthetic_config = "small"
-  c.height, c.width = 64, 192
-  c.batch_size = 2
+  c.data.name = "synthetic"
+  c.data.synthetic_config = "small"
+  c.data.height, c.data.width = 64, 192
+  c.data.batch_size = 2
   common.from_scratch(c)
-  c.num_workers = 2
+  c.data.num_workers = 2
   return c

@@ -1,8 +1,9 @@
 """Benchmarks the fused Mono-ViFI train step or the depth predictor (a benchmark, not a test).
 
   python experiments/benchmark.py --config configs/depth.py:ResNet18_KITTI_MR \
-      --config.height=96 --config.width=320 --config.batch_size=2 --steps 5 --output bench.json
-  python experiments/benchmark.py --mode single --config.height=192 --config.width=640
+      --config.data.height=96 --config.data.width=320 --config.data.batch_size=2 --steps 5 \
+      --output bench.json
+  python experiments/benchmark.py --mode single --config.data.height=192 --config.data.width=640
 
 ``--mode step`` (default) feeds a fixed random batch to the compiled train step
 (no input pipeline, so this measures the device step alone). ``--mode single``
@@ -33,12 +34,16 @@ from ml_collections import config_flags  # noqa: E402
 from mono_vifi_jax import benchmarking  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file(
-    "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR", "Run configuration.",
+    "config",
+    os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR",
+    "Run configuration.",
     lock_config=True)
-_MODE = flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
-                          "The train step, or single-/multi-frame inference (stream: per new frame of a video).")
+_MODE = flags.DEFINE_enum(
+    "mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
+    "The train step, or single-/multi-frame inference (stream: per new frame of a video).")
 _STEPS = flags.DEFINE_integer("steps", 5, "Timed calls after the compiled first one.")
-_BATCH = flags.DEFINE_integer("batch_size", 1, "Inference batch size (the step uses config.batch_size).")
+_BATCH = flags.DEFINE_integer("batch_size", 1,
+                              "Inference batch size (the step uses config.data.batch_size).")
 _VFI_SIZE = flags.DEFINE_enum("vfi_size", "small", ("small", "large"),
                               "The interpolator of multi-frame inference.")
 _OUTPUT = flags.DEFINE_string("output", "", "Write the results here as JSON.")
@@ -50,9 +55,16 @@ def main(argv):
 
   config = _CONFIG.value
   dev = jax.devices()[0]
-  result = {"mode": _MODE.value, "config": config.name, "height": config.height,
-            "width": config.width, "backbone": config.backbone, "dtype": config.dtype,
-            "devices": jax.device_count(), "device_kind": getattr(dev, "device_kind", dev.platform)}
+  result = {
+      "mode": _MODE.value,
+      "config": config.name,
+      "height": config.data.height,
+      "width": config.data.width,
+      "backbone": config.model.backbone,
+      "dtype": config.model.dtype,
+      "devices": jax.device_count(),
+      "device_kind": getattr(dev, "device_kind", dev.platform)
+  }
   if _MODE.value == "step":
     compiled, state, batch, compile_s = benchmarking.compile_step(config)
     holder = {"state": state}
@@ -61,15 +73,16 @@ def main(argv):
       holder["state"], holder["metrics"] = compiled(holder["state"], batch)
       jax.block_until_ready(holder["metrics"])
 
-    batch_size = config.batch_size
-    result.update(batch_size=batch_size, vfi_size=config.vfi_size,
+    batch_size = config.data.batch_size
+    result.update(batch_size=batch_size, vfi_size=config.teacher.size,
                   xla_program_bytes=benchmarking.program_memory(compiled))
   else:
     run, compiled, compile_s = benchmarking.compile_inference(config, _MODE.value, _BATCH.value,
                                                               _VFI_SIZE.value)
     result["xla_program_bytes"] = benchmarking.program_memory(compiled)
     batch_size = _BATCH.value
-    result.update(batch_size=batch_size, vfi_size=_VFI_SIZE.value if _MODE.value == "multi" else None)
+    result.update(
+        batch_size=batch_size, vfi_size=_VFI_SIZE.value if _MODE.value == "multi" else None)
   result["xla_flops_per_call"] = benchmarking.program_flops(compiled)
   sec, times = benchmarking.time_calls(run, _STEPS.value)
   mem, mem_kind = benchmarking.peak_memory_bytes()

@@ -221,7 +221,7 @@ def our_step(height: int, width: int, batch_size: int):
   from configs import depth as depth_configs
   config = depth_configs.get_config("ResNet18_KITTI_MR")
   with config.unlocked():
-    config.height, config.width, config.batch_size = height, width, batch_size
+    config.data.height, config.data.width, config.data.batch_size = height, width, batch_size
   compiled, state, batch, _ = benchmarking.compile_step(config)
   holder = [state]
 
@@ -399,7 +399,8 @@ def _child(cmd, what: str) -> dict:
                           stderr=subprocess.PIPE, text=True, check=False)
     if proc.returncode != 0 or not os.path.isfile(out):
       tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
-      raise SystemExit(f"error: the {what} benchmark process failed (exit {proc.returncode}):\n{tail}")
+      raise SystemExit(
+          f"error: the {what} benchmark process failed (exit {proc.returncode}):\n{tail}")
     with open(out) as f:
       return json.load(f)
 
@@ -415,10 +416,10 @@ def run_both(args) -> dict:
                   "--threads", str(args.threads), "--seed", str(args.seed),
                   "--torch_device", args.torch_device]
   ours_cmd = [sys.executable, os.path.join(here, "benchmark.py"), "--mode", args.mode,
-              f"--config.height={args.height}", f"--config.width={args.width}",
+              f"--config.data.height={args.height}", f"--config.data.width={args.width}",
               f"--steps={args.steps}"]
   if args.mode == "step":
-    ours_cmd.append(f"--config.batch_size={args.batch_size}")
+    ours_cmd.append(f"--config.data.batch_size={args.batch_size}")
   runs = {"official": [], "ours": []}
   for r in range(args.rounds):
     for side, cmd in (("official", official_cmd), ("ours", ours_cmd)):

@@ -13,7 +13,7 @@
   python experiments/build_dataset.py kitti_gt --raw_dir /data/kitti_raw \
       --split test=splits/eigen/test_files.txt --output /data/gt_depths.npz
 
-Prints the store directory: pass it as ``--config.dataset.store_dir``. The raw
+Prints the store directory: pass it as ``--config.data.store_dir``. The raw
 folders are only read; everything is written under ``--data_dir``. Bad input
 (a missing frame, a corrupt image, a missing intrinsics file, a short sequence)
 stops before anything is written, with one message naming the file.
@@ -35,7 +35,8 @@ def _pairs(items, what):
 
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("kind", choices=["kitti", "kitti_gt", "cityscapes", "make3d", "folder", "synthetic"])
+  p.add_argument(
+      "kind", choices=["kitti", "kitti_gt", "cityscapes", "make3d", "folder", "synthetic"])
   p.add_argument("--raw_dir", help="the raw dataset root (read only)")
   p.add_argument("--data_dir", help="where the store is written")
   p.add_argument("--split", action="append", help="NAME=FILE (kitti) or NAME=seq1,seq2 (folder)")
@@ -45,8 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--gt_depth_dir")
   p.add_argument("--collect_train", action="store_true", help="cityscapes: every train sequence")
   p.add_argument("--stride", type=int, default=1, help="folder: keep every n-th frame")
-  p.add_argument("--static_threshold", type=float, default=0.0,
-                 help="folder: drop frames whose mean abs difference to the last kept one is below this")
+  p.add_argument(
+      "--static_threshold",
+      type=float,
+      default=0.0,
+      help="folder: drop frames whose mean abs difference to the last kept one is below this")
   p.add_argument("--synthetic_config", default="small", help="synthetic: tiny, small or kitti")
   p.add_argument("--output", help="kitti_gt: the .npz to write")
   return p
@@ -62,7 +66,8 @@ def main(argv=None) -> int:
     elif args.kind == "kitti_gt":
       from mono_vifi_jax.data import kitti  # pylint: disable=import-outside-toplevel
       (name, split_file), = _pairs(args.split, "split").items()
-      store = kitti.export_gt_depth(args.raw_dir, split_file, args.output or f"gt_depths_{name}.npz")
+      store = kitti.export_gt_depth(args.raw_dir, split_file, args.output or
+                                    f"gt_depths_{name}.npz")
     elif args.kind == "kitti":
       from mono_vifi_jax.data import kitti  # pylint: disable=import-outside-toplevel
       store = kitti.build_kitti(args.raw_dir, args.data_dir, _pairs(args.split, "split"),

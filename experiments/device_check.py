@@ -52,8 +52,8 @@ def _config(height, width, batch_size, vfi_size="large"):
   from configs import depth  # pylint: disable=import-outside-toplevel
   config = depth.get_config("ResNet18_KITTI_MR")
   with config.unlocked():
-    config.height, config.width, config.batch_size, config.vfi_size = (height, width, batch_size,
-                                                                        vfi_size)
+    config.data.height, config.data.width, config.data.batch_size, config.teacher.size = (
+        height, width, batch_size, vfi_size)
   return config
 
 
@@ -63,8 +63,12 @@ def parity_tests(dry):
   proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *files],
                         cwd=_ROOT, env=env, capture_output=True, text=True, check=False)
   lines = proc.stdout.strip().splitlines()
-  return {"files": list(files), "returncode": proc.returncode, "summary": lines[-1] if lines else "",
-          "failures": [l for l in lines if l.startswith("FAILED")][:20]}
+  return {
+      "files": list(files),
+      "returncode": proc.returncode,
+      "summary": lines[-1] if lines else "",
+      "failures": [l for l in lines if l.startswith("FAILED")][:20]
+  }
 
 
 def train_step(dry, steps):

@@ -1,7 +1,7 @@
 """Where the fused train step's time goes: a per-op-family table from an XLA profile.
 
-  python experiments/profile_step.py --config.height=192 --config.width=640 \
-      --config.batch_size=2 --steps 2 --output profile.json
+  python experiments/profile_step.py --config.data.height=192 --config.data.width=640 \
+      --config.data.batch_size=2 --steps 2 --output profile.json
 
 A benchmark tool, not a test. It compiles ``benchmarking.compile_step``'s step
 (a fixed random batch), runs it once untimed, then ``--steps`` times under
@@ -42,7 +42,9 @@ from ml_collections import config_flags  # noqa: E402
 from mono_vifi_jax import benchmarking  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file(
-    "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR", "Run configuration.",
+    "config",
+    os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR",
+    "Run configuration.",
     lock_config=True)
 _MODE = flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
                           "The train step, or single-/multi-frame inference (batch 1, IFRNet-S).")
@@ -219,8 +221,8 @@ def main(argv):
     rows.append({"hlo_op": op, "ms": round(ms, 3), "family": fam, "pass": phase, "network": net,
                  "op_name": instrs.get(op, ("", None, ""))[2]})
   rows.sort(key=lambda r: -r["ms"])
-  print(f"{_MODE.value}: {config.name} {config.height}x{config.width} batch "
-        f"{config.batch_size if _MODE.value == 'step' else 1}, "
+  print(f"{_MODE.value}: {config.name} {config.data.height}x{config.data.width} batch "
+        f"{config.data.batch_size if _MODE.value == 'step' else 1}, "
         f"{jax.devices()[0].device_kind}: compile {compile_s:.1f} s, {wall:.2f} s/step under the "
         f"profiler, {total:.0f} ms/step of op time summed over threads")
   print(table(by_family_pass, total, "By family and pass", "family (pass)"))
@@ -233,11 +235,23 @@ def main(argv):
           f"{r['op_name'][-90:]} |")
   if _OUTPUT.value:
     with open(_OUTPUT.value, "w") as f:
-      json.dump({"mode": _MODE.value, "config": config.name, "height": config.height, "width": config.width,
-                 "batch_size": config.batch_size, "compile_s": compile_s,
-                 "sec_per_step_profiled": wall, "op_ms_per_step": total,
-                 "by_family": dict(by_family), "by_network": dict(by_network),
-                 "by_family_pass": dict(by_family_pass), "instructions": rows}, f, indent=1)
+      json.dump(
+          {
+              "mode": _MODE.value,
+              "config": config.name,
+              "height": config.data.height,
+              "width": config.data.width,
+              "batch_size": config.data.batch_size,
+              "compile_s": compile_s,
+              "sec_per_step_profiled": wall,
+              "op_ms_per_step": total,
+              "by_family": dict(by_family),
+              "by_network": dict(by_network),
+              "by_family_pass": dict(by_family_pass),
+              "instructions": rows
+          },
+          f,
+          indent=1)
 
 
 if __name__ == "__main__":

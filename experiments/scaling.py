@@ -58,8 +58,8 @@ def step_config(args):
   config = depth.get_config({"resnet18": "ResNet18", "litemono": "LiteMono",
                              "dhrnet": "DHRNet"}[args.backbone] + "_KITTI_MR")
   with config.unlocked():
-    config.height, config.width = args.height, args.width
-    config.vfi_size, config.dtype = args.vfi_size, args.dtype
+    config.data.height, config.data.width = args.height, args.width
+    config.teacher.size, config.model.dtype = args.vfi_size, args.dtype
   return config
 
 

@@ -2,7 +2,7 @@
 
   python experiments/train.py                                    # the demo, in runs/demo
   python experiments/train.py --config configs/depth.py:ResNet18_KITTI_MR \
-      --config.dataset.store_dir=... --config.vfi_weights=... --workdir runs/r18_mr
+      --config.data.store_dir=... --config.teacher.weights=... --workdir runs/r18_mr
   python experiments/train.py --config configs/depth.py:ResNet18_KITTI_MR --print_config
 
 Any config field can be overridden with ``--config.<field>=<value>``

@@ -4,7 +4,8 @@ Run::
 
   python experiments/train_vfi.py --config configs/vfi.py:synthetic --workdir runs/vfi_syn
   python experiments/train_vfi.py --config configs/vfi.py:S_KITTI --workdir runs/vfi_s_kitti \\
-      --config.data_dir=/data/kitti_store --config.init_weights=weights/IFRNet_S_Vimeo90K.pth
+      --config.data.data_dir=/data/kitti_store \
+      --config.model.init_weights=weights/IFRNet_S_Vimeo90K.pth
 
 Single fields are overridden with ``--config.<field>=<value>``. Re-running with
 the same ``--workdir`` resumes from its latest checkpoint. The final weights are

@@ -73,7 +73,7 @@ def compile_step(config, devices=None, batch_size=None):
   Args:
     config: a depth config (``configs/depth.py``).
     devices: the devices of the data mesh (default: all).
-    batch_size: the global batch (default ``config.batch_size``); a multiple of
+    batch_size: the global batch (default ``config.data.batch_size``); a multiple of
       ``len(devices)``.
 
   Returns ``(compiled, state, batch, compile_seconds)``; ``compiled(state,
@@ -86,20 +86,23 @@ def compile_step(config, devices=None, batch_size=None):
   from mono_vifi_jax.data import fake
 
   nets = trainer.build_networks(config)
-  tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
+  tx = ts.make_optimizer(config.optim.lr, weight_decay=config.optim.weight_decay)
   mesh = ts.make_data_mesh(devices)
-  state = ts.replicate(jax.device_get(ts.create_train_state(
-      nets.init(jax.random.PRNGKey(0), config.height, config.width), jax.random.PRNGKey(1), tx)),
-      mesh)
+  state = ts.replicate(
+      jax.device_get(
+          ts.create_train_state(
+              nets.init(jax.random.PRNGKey(0), config.data.height, config.data.width),
+              jax.random.PRNGKey(1), tx)), mesh)
   step = ts.jit_train_step(mesh=mesh, nets=nets, tx=tx,
-                           schedule=ts.step_decay_schedule(config.lr, 1000, [15]),
-                           encoder_double_update=config.encoder_double_update,
-                           use_affine=config.use_affine, lamda=config.lamda)
-  batch_size = config.batch_size if batch_size is None else int(batch_size)
+                           schedule=ts.step_decay_schedule(config.optim.lr, 1000, [15]),
+                           encoder_double_update=config.optim.encoder_double_update,
+                           use_affine=config.loss.use_affine, lamda=config.loss.lamda)
+  batch_size = config.data.batch_size if batch_size is None else int(batch_size)
   if batch_size % mesh.devices.size:
     raise ValueError(f"batch {batch_size} is not divisible by {mesh.devices.size} devices")
   sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-  batch = jax.device_put(fake.random_batch(config.height, config.width, batch_size), sharded)
+  batch = jax.device_put(
+      fake.random_batch(config.data.height, config.data.width, batch_size), sharded)
   t0 = time.time()
   compiled = step.lower(state, batch).compile()
   return compiled, state, batch, time.time() - t0
@@ -167,11 +170,15 @@ def compile_inference(config, mode: str, batch_size: int = 1, vfi_size: str = "s
   from mono_vifi_jax.evaluation import predictor
   if mode not in INFERENCE_MODES:
     raise ValueError(f"mode must be one of {INFERENCE_MODES}, got {mode!r}")
-  nets = mono_vifi.Networks.build(config.backbone, height=config.height, width=config.width,
-                                  vfi_size=vfi_size, use_pi=config.use_pi)
-  variables = nets.init(jax.random.PRNGKey(0), config.height, config.width)
-  frames = np.random.default_rng(0).random((batch_size, 3, config.height, config.width, 3),
-                                           np.float32)
+  nets = mono_vifi.Networks.build(
+      config.model.backbone,
+      height=config.data.height,
+      width=config.data.width,
+      vfi_size=vfi_size,
+      use_pi=config.model.use_pi)
+  variables = nets.init(jax.random.PRNGKey(0), config.data.height, config.data.width)
+  frames = np.random.default_rng(0).random(
+      (batch_size, 3, config.data.height, config.data.width, 3), np.float32)
   if mode == "stream":
     return _compile_streaming(nets, variables, frames[:1, 1])
   kwargs = dict(nets=nets, single=mode == "single", multi=mode == "multi")

@@ -14,6 +14,7 @@ pure function of (seed, step), the step is also the data position: restoring
 the state restores the run exactly.
 """
 
+import fnmatch
 import json
 import os
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
@@ -63,14 +64,15 @@ class Checkpointer:
     self._manager.close()
 
 
-# Fields a resumed run may change. The cadence fields change nothing that is
-# computed; ``lr``, ``warmup_lr`` and ``seed`` change the run from the restored
-# step on (the rate of every later step; the data order and augmentation draws,
-# which are functions of (seed, step)), which is what the advice of a NaN stop
-# asks for. Every change is appended to ``<workdir>/config_history.jsonl``.
-RESUME_OVERRIDES = ("total_steps", "num_epochs", "log_every", "checkpoint_every",
-                    "eval_every_epochs", "eval_every_steps", "num_vis", "num_workers",
-                    "keep_checkpoints", "lr", "warmup_lr", "seed")
+# Fields a resumed run may change, as dotted names (``*`` matches a phase's name).
+# The cadence fields change nothing that is computed; the learning rates and
+# ``seed`` change the run from the restored step on (the rate of every later
+# step; the data order and augmentation draws, which are functions of (seed,
+# step)), which is what the advice of a NaN stop asks for. Every change is
+# appended to ``<workdir>/config_history.jsonl``.
+RESUME_OVERRIDES = ("optim.total_steps", "optim.num_epochs", "log_every", "checkpoint_every",
+                    "evals.every_epochs", "evals.every_steps", "evals.num_vis",
+                    "data.num_workers", "keep_checkpoints", "optim.lr", "phases.*.lr", "seed")
 HISTORY_FILE = "config_history.jsonl"
 
 
@@ -91,6 +93,17 @@ def _as_saved(config_dict: Mapping[str, Any], root: str) -> Dict[str, Any]:
   return _portable(json.loads(json.dumps(dict(config_dict), default=str)), os.path.abspath(root))
 
 
+def _flat(tree: Mapping[str, Any], prefix: str = "") -> Dict[str, Any]:
+  """``{dotted.name: leaf}`` of a nested config dict (a field that is an empty dict stays one)."""
+  out = {}
+  for k, v in tree.items():
+    if isinstance(v, Mapping) and v:
+      out.update(_flat(v, f"{prefix}{k}."))
+    else:
+      out[prefix + k] = v
+  return out
+
+
 def config_changes(workdir: str, config_dict: Mapping[str, Any],
                    may_differ: Sequence[str] = RESUME_OVERRIDES,
                    root: Optional[str] = None) -> Dict[str, Tuple[Any, Any]]:
@@ -102,7 +115,8 @@ def config_changes(workdir: str, config_dict: Mapping[str, Any],
   Args:
     workdir: the run directory.
     config_dict: the config as plain JSON-able data.
-    may_differ: top-level keys that may change between a run and its resume.
+    may_differ: dotted names (``fnmatch`` patterns) of the fields that may change
+      between a run and its resume.
     root: the directory that paths are stored relative to (default: ``workdir``;
       a run nested in another one's workdir passes that one).
 
@@ -117,9 +131,10 @@ def config_changes(workdir: str, config_dict: Mapping[str, Any],
     return {}
   with open(path) as f:
     saved = json.load(f)
-  current = _as_saved(config_dict, root or workdir)
+  saved = _flat(saved)
+  current = _flat(_as_saved(config_dict, root or workdir))
   changed = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
-  refused = [k for k in changed if k not in may_differ]
+  refused = [k for k in changed if not any(fnmatch.fnmatchcase(k, p) for p in may_differ)]
   if refused:
     details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in refused)
     raise ValueError(f"{path}: this workdir holds a run with a different config ({details}). "

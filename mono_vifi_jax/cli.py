@@ -52,9 +52,13 @@ def override_names(argv: Sequence[str], flag: str = "config") -> List[str]:
 
 
 # Names people reach for first, and the fields they mean.
-ALIASES = {"learning_rate": "lr", "epochs": "num_epochs", "steps": "total_steps",
-           "lambda": "lamda", "num_steps": "total_steps", "batch": "batch_size",
-           "workers": "num_workers", "teacher_weights": "vfi_weights"}
+ALIASES = {"learning_rate": "optim.lr", "lr": "optim.lr", "epochs": "optim.num_epochs",
+           "steps": "optim.total_steps", "total_steps": "optim.total_steps",
+           "lambda": "loss.lamda", "lamda": "loss.lamda", "num_steps": "optim.total_steps",
+           "batch": "data.batch_size", "batch_size": "data.batch_size",
+           "height": "data.height", "width": "data.width", "workers": "data.num_workers",
+           "teacher_weights": "teacher.weights", "vfi_weights": "teacher.weights",
+           "backbone": "model.backbone", "dataset": "data.name"}
 
 
 def closest_fields(name: str, fields: Sequence[str], n: int = 3) -> List[str]:
@@ -84,6 +88,15 @@ def check_overrides(config: ml_collections.ConfigDict, argv: Sequence[str],
                      f"{close} (--print_config lists every field with its meaning)")
 
 
+def meaning_of(name: str, meanings: Mapping[str, str]) -> str:
+  """The meaning of a dotted field: its own, or that of the closest group above it."""
+  parts = name.split(".")
+  for i in range(len(parts), 0, -1):
+    if ".".join(parts[:i]) in meanings:
+      return meanings[".".join(parts[:i])]
+  return ""
+
+
 def describe_config(config: ml_collections.ConfigDict,
                     meanings: Optional[Mapping[str, str]] = None) -> str:
   """The config, one ``name = value  # meaning`` line per field."""
@@ -92,7 +105,7 @@ def describe_config(config: ml_collections.ConfigDict,
   lines = []
   for name, value in fields.items():
     text = f"{name} = {value!r}"
-    meaning = (meanings or {}).get(name, "")
+    meaning = meaning_of(name, meanings or {})
     lines.append(f"{text:<{width}}  # {meaning}" if meaning else text)
   return "\n".join(lines)
 

@@ -4,7 +4,7 @@
   python -m mono_vifi_jax.export_weights --workdir runs/demo --step 250 --output demo_250
 
 The output is what ``experiments/evaluate.py``, ``experiments/predict.py`` and
-``--config.init_weights`` load (``pretrained_io``): every trained network with
+``--config.model.init_weights`` load (``pretrained_io``): every trained network with
 its BatchNorm statistics, and the frozen teacher (``vfi``). The workdir's
 ``config.json`` supplies the metadata (backbone, input size, teacher size). A
 finished run of ``experiments/train.py`` has already written the last step's
@@ -50,10 +50,16 @@ def export(workdir: str, output: str, step: Optional[int] = None) -> str:
     state = ckpt.restore(os.path.join(directory, str(step), "default"))
   variables = predictor_lib.variables_from_state(state["params"], state["batch_stats"],
                                                  state["vfi"])
-  return pretrained_io.save_pretrained(output, variables, {
-      "backbone": config["backbone"], "height": config["height"], "width": config["width"],
-      "vfi_size": config["vfi_size"], "config": config.get("name"), "step": step,
-      "source": f"mono_vifi_jax.export_weights of {workdir}"})
+  return pretrained_io.save_pretrained(
+      output, variables, {
+          "backbone": config["model"]["backbone"],
+          "height": config["data"]["height"],
+          "width": config["data"]["width"],
+          "vfi_size": config["teacher"]["size"],
+          "config": config.get("name"),
+          "step": step,
+          "source": f"mono_vifi_jax.export_weights of {workdir}"
+      })
 
 
 def main(argv=None) -> None:

@@ -43,7 +43,7 @@ def check_finite(metrics: Mapping[str, float], step: int) -> None:
       raise NonFiniteError(f"step {step}: {name} = {metrics[name]} is not finite; nothing was "
                            "saved after the last finite check. "
                            "Check the input data, or rerun the same command with a lower "
-                           "--config.lr or another --config.seed: a resume may change both "
+                           "--config.optim.lr or another --config.seed: a resume may change both "
                            "(recorded in config_history.jsonl) and continues from the last "
                            "checkpoint.")
 

@@ -4,7 +4,7 @@
 pure function of the parameters, so ``jax.grad`` of it and everything around
 it compile into one XLA program. ``monocular_losses`` is the plain monocular
 (monodepth2) objective on the real target alone, used to warm up networks
-trained from scratch (``config.warmup_monocular_steps``; not official). The batch is a flat dict (see
+trained from scratch (a ``monocular`` phase, ``config.phases``; not official). The batch is a flat dict (see
 ``mono_vifi_jax.data.pipeline`` for how it is produced):
 
 =====================  ====================  ==========================================
@@ -263,6 +263,29 @@ MF_CALLS = (("a-1", "a0", "a+1"),        # the (previous, centre, next) calls th
 MF_FLOWS = ("flows_t", "n_t", "p_t")     # ... with the flows and mask of this VFI call
 
 
+def loss_selection(virtual_targets: bool = True, multi_frame: bool = True,
+                   use_affine: bool = True) -> Tuple[str, ...]:
+  """The terms that enter the loss: ``BASE_TERMS`` names and ``svdc_<target>`` /
+  ``sadc_<target>``; all of them with every option on (the official objective).
+
+  The options remove, in the order of the paper's ablation, the virtual targets
+  t∓½ (``virtual_targets``), the multi-frame model (``multi_frame``: its
+  photometric terms and SVDC), and the affine branch (``use_affine``: the
+  affine-view terms and SADC). ``lamda`` = 0 removes the consistency terms.
+  """
+  if use_affine and not multi_frame:
+    raise ValueError("loss.use_affine needs loss.multi_frame: the SADC term compares the affine "
+                     "view's depth with the multi-frame depth")
+  targets = TARGETS if virtual_targets else TARGETS[:1]
+  kinds = ("sf",) + (("mf",) if multi_frame else ()) + (("affine",) if use_affine else ())
+  used = [f"{k}_{x}" for k in kinds for x in targets]
+  if multi_frame:
+    used += [f"svdc_{x}" for x in targets]
+  if use_affine:
+    used += [f"sadc_{x}" for x in targets]
+  return tuple(used)
+
+
 def _call_index(calls, names):
   """Positions of ``names`` in a call list (``ENCODER_CALLS``, or ``VFI_CALLS``' names)."""
   order = [c if isinstance(c, str) else c[0] for c in calls]
@@ -288,10 +311,15 @@ def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds
     ``(t_prev [K/2, B, 4, 4], t_next [K/2, B, 4, 4], new pose-encoder statistics)``.
   """
   feats, stats = _stacked_calls(
-      nets.pose_encoder, {"params": params["pose_encoder"], "batch_stats": batch_stats["pose_encoder"]},
-      jnp.concatenate([firsts, seconds], -1), train=train, data_shards=data_shards)
-  axisangle, translation = map_calls(lambda f: nets.pose.apply({"params": params["pose"]}, f), feats,
-                                     data_shards=data_shards)
+      nets.pose_encoder, {
+          "params": params["pose_encoder"],
+          "batch_stats": batch_stats["pose_encoder"]
+      },
+      jnp.concatenate([firsts, seconds], -1),
+      train=train,
+      data_shards=data_shards)
+  axisangle, translation = map_calls(
+      lambda f: nets.pose.apply({"params": params["pose"]}, f), feats, data_shards=data_shards)
   t_fwd = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], False)
   t_inv = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], True)
   return t_inv[0::2], t_fwd[1::2], stats
@@ -308,7 +336,8 @@ def _base_term(disp, depth, target, src_prev, src_next, pose_prev, pose_next, ma
 def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
                    nets: Networks, lamda: float = 0.2, use_affine: bool = True,
-                   smoothness_weight: float = 1e-3, train: bool = True, data_shards: int = 1):
+                   smoothness_weight: float = 1e-3, virtual_targets: bool = True,
+                   multi_frame: bool = True, train: bool = True, data_shards: int = 1):
   """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
 
   Repeated network calls are stacked on a leading "call" axis and vmapped (see
@@ -329,6 +358,12 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     lamda: weight of the depth-consistency losses (0.2 in every config).
     use_affine: include the affine branch (on in every official config).
     smoothness_weight: weight of the edge-aware smoothness (1e-3).
+    virtual_targets: the terms of the virtual targets t−½ and t+½ enter the loss
+      (off: only target t's; an ablation, ``loss_selection``).
+    multi_frame: the multi-frame terms and SVDC enter the loss (off: an
+      ablation; needs ``use_affine`` off, as SADC compares with the multi-frame
+      depth). Terms left out are still computed and reported, with no
+      gradient; the networks run as in the full objective.
     train: BatchNorm on batch statistics (updating the running ones).
     data_shards: the number of devices the batch axis is sharded over; the
       networks then run data-parallel (``map_calls``).
@@ -428,8 +463,12 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 
   # 7. Depth consistency: SVDC (single vs multi-frame) and SADC (affine view restored).
   svdc = jax.vmap(losses.svdc_loss)(depth_sf[:3], depth_mf)
-  loss_base = jnp.sum(base_values)
-  loss_dc = jnp.sum(svdc)
+  used = loss_selection(virtual_targets, multi_frame, use_affine)
+  def pick(values, names):  # the used terms (all: the array itself, as the reference sums it)
+    idx = [i for i, n in enumerate(names) if n in used]
+    return values if len(idx) == len(names) else values[jnp.array(idx, jnp.int32)]
+  loss_base = jnp.sum(pick(base_values, BASE_TERMS[:n_base]))
+  loss_dc = jnp.sum(pick(svdc, [f"svdc_{x}" for x in TARGETS]))
   terms: Dict[str, Array] = {}
   for i, name in enumerate(BASE_TERMS[:n_base]):
     terms[f"base/{name}"] = base_values[i]
@@ -441,7 +480,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     sadc = jax.vmap(lambda da, ds, dm: affine.sadc_loss(
         da, ds, dm, batch["valid_mask_cons"], angle, box, ratio, losses.si_log_loss))(
             depth_sf[3:], depth_sf[:3], depth_mf)
-    loss_dc = loss_dc + jnp.sum(sadc)
+    loss_dc = loss_dc + jnp.sum(pick(sadc, [f"sadc_{x}" for x in TARGETS]))
     for i, x in enumerate(TARGETS):
       terms[f"sadc/{x}"] = sadc[i]
 
@@ -509,7 +548,7 @@ OBJECTIVES = {"mono_vifi": compute_losses, "monocular": monocular_losses}
 def multi_from_single(params: Mapping[str, Any]) -> Dict[str, Any]:
   """Params whose multi-frame model starts as a copy of the single-frame one.
 
-  Not part of the official recipe (``config.warmup_init_multi_from_single``):
+  Not part of the official recipe (a phase's ``init``, ``config.phases``):
   after a monocular warm-up the multi-frame decoder and fusion are still at
   their initialisation, and from the first Mono-ViFI step the SVDC term pulls
   the trained single-frame depth towards that untrained prediction. Here

@@ -1,6 +1,6 @@
 """The full job behind ``experiments/train.py``: teacher, training, evaluation, pictures.
 
-1. The frozen teacher: ``config.vfi_weights``, or (``config.pretrain_vfi``) an
+1. The frozen teacher: ``config.teacher.weights``, or (``config.teacher.pretrain``) an
    IFRNet pre-trained first in ``<workdir>/vfi`` on the same data.
 2. ``trainer.train_and_evaluate`` (resumable), evaluating at epoch ends.
 3. The trained weights as a ``pretrained_io`` directory ``<workdir>/weights``
@@ -37,47 +37,50 @@ RESULTS_FILE = "results.json"
 
 def teacher_config(config: ml_collections.ConfigDict, workdir: str,
                    vfi_base: Optional[ml_collections.ConfigDict] = None):
-  """``(config, vfi_config)``: with ``config.pretrain_vfi`` and no ``vfi_weights``, the
+  """``(config, vfi_config)``: with ``config.teacher.pretrain`` and no ``teacher.weights``, the
   config pointing at the teacher that ``<workdir>/vfi`` will hold, and the teacher's
   pre-training config (``vfi_base``, e.g. ``configs/vfi.py:synthetic``, fitted to
   the depth run's data and size); otherwise ``(config, None)``. Nothing is written."""
-  if config.vfi_weights or not config.pretrain_vfi:
+  if config.teacher.weights or not config.teacher.pretrain:
     return config, None
   if vfi_base is None:
-    raise ValueError("config.pretrain_vfi needs the teacher's pre-training config: pass "
+    raise ValueError("config.teacher.pretrain needs the teacher's pre-training config: pass "
                      "vfi_base (experiments/train.py passes configs/vfi.py:synthetic)")
   from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
   vfi_config = ml_collections.ConfigDict(vfi_base.to_dict())
   with vfi_config.unlocked():
-    vfi_config.vfi_size = config.vfi_size
+    vfi_config.model.size = config.teacher.size
     # Train the teacher at the depth network's input size, with crops that keep
     # IFRNet's half-width internal size a multiple of 16.
-    vfi_config.height, vfi_config.width = config.height, config.width
-    vfi_config.crop_height, vfi_config.crop_width = config.height - 16, config.width - 32
+    vfi_config.data.height, vfi_config.data.width = config.data.height, config.data.width
+    vfi_config.data.crop_height = config.data.height - 16
+    vfi_config.data.crop_width = config.data.width - 32
     vfi_config.seed = config.seed
-    if config.pretrain_vfi_steps > 0:
-      vfi_config.total_steps = config.pretrain_vfi_steps
-    if config.dataset.name == "synthetic":
-      vfi_config.dataset = "synthetic"
-      vfi_config.synthetic_config = config.dataset.synthetic_config
-      vfi_config.data_dir = config.dataset.data_dir or os.path.join(workdir, "data")
+    if config.teacher.pretrain_steps > 0:
+      vfi_config.optim.total_steps = config.teacher.pretrain_steps
+    if config.data.name == "synthetic":
+      vfi_config.data.name = "synthetic"
+      vfi_config.data.synthetic_config = config.data.synthetic_config
+      vfi_config.data.data_dir = config.data.data_dir or os.path.join(workdir, "data")
     else:
-      if not config.dataset.store_dir:
-        raise ValueError(f"dataset.name={config.dataset.name!r} needs --config.dataset.store_dir="
+      if not config.data.store_dir:
+        raise ValueError(f"data.name={config.data.name!r} needs --config.data.store_dir="
                          "<the frame store experiments/build_dataset.py printed>")
-      vfi_config.dataset = config.dataset.name
-      vfi_config.data_dir = config.dataset.store_dir
-      vfi_config.split = config.dataset.train_split
+      vfi_config.data.name = config.data.name
+      vfi_config.data.data_dir = config.data.store_dir
+      vfi_config.data.train_split = config.data.train_split
       # The teacher's PSNR evaluation needs a held-out split; a store without one skips it.
-      if vfi_config.eval_split not in data_pipeline.store_splits(config.dataset.store_dir):
-        vfi_config.eval_split = ""
+      if vfi_config.data.eval_split not in data_pipeline.store_splits(config.data.store_dir):
+        vfi_config.data.eval_split = ""
   config = ml_collections.ConfigDict(config.to_dict())
-  config.vfi_weights = os.path.join(workdir, VFI_DIR, vfi_training.WEIGHTS_DIR)
+  config.teacher.weights = os.path.join(workdir, VFI_DIR, vfi_training.WEIGHTS_DIR)
   return config, vfi_config
 
 
-def ensure_teacher(config: ml_collections.ConfigDict, workdir: str,
-                   vfi_base: Optional[ml_collections.ConfigDict] = None) -> ml_collections.ConfigDict:
+def ensure_teacher(
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    vfi_base: Optional[ml_collections.ConfigDict] = None) -> ml_collections.ConfigDict:
   """Returns the config with ``vfi_weights`` set, pre-training IFRNet first if asked
   (a no-op when ``<workdir>/vfi`` already holds the finished teacher)."""
   config, vfi_config = teacher_config(config, workdir, vfi_base)
@@ -85,7 +88,7 @@ def ensure_teacher(config: ml_collections.ConfigDict, workdir: str,
     from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
     weights = vfi_training.train_vfi(vfi_config, os.path.join(workdir, VFI_DIR),
                                      root=workdir)["weights_dir"]
-    assert os.path.samefile(weights, config.vfi_weights), (weights, config.vfi_weights)
+    assert os.path.samefile(weights, config.teacher.weights), (weights, config.teacher.weights)
   return config
 
 
@@ -94,7 +97,7 @@ def check_workdir(config: ml_collections.ConfigDict, workdir: str,
   """Refuses (``ValueError``) a network size that is not a multiple of 32, and a
   config that the workdir's run, or its teacher's, would refuse on resume, before
   anything is written."""
-  data_pipeline.check_size(config.height, config.width)
+  data_pipeline.check_size(config.data.height, config.data.width)
   config, vfi_config = teacher_config(config, workdir, vfi_base)
   ckpt_lib.config_changes(workdir, config.to_dict())
   if vfi_config is not None:
@@ -108,7 +111,9 @@ def finished_run(config: ml_collections.ConfigDict, workdir: str) -> Optional[Di
     return None
   with open(os.path.join(workdir, ckpt_lib.CONFIG_FILE)) as f:
     saved = json.load(f)
-  if saved.get("total_steps") != config.total_steps or saved.get("num_epochs") != config.num_epochs:
+  optim = saved.get("optim", {})
+  if (optim.get("total_steps"), optim.get("num_epochs")) != (config.optim.total_steps,
+                                                             config.optim.num_epochs):
     return None  # a longer run: train on
   with open(path) as f:
     return json.load(f)
@@ -128,8 +133,8 @@ def export_weights(workdir: str, variables: Mapping[str, Any], config) -> str:
     if os.path.exists(path):
       shutil.rmtree(path)
     pretrained_io.save_pretrained(path, variables, {
-        "backbone": config.backbone, "height": config.height, "width": config.width,
-        "vfi_size": config.vfi_size, "source": "mono_vifi_jax training", "config": config.name})
+        "backbone": config.model.backbone, "height": config.data.height, "width": config.data.width,
+        "vfi_size": config.teacher.size, "source": "mono_vifi_jax training", "config": config.name})
   return path
 
 
@@ -142,16 +147,20 @@ class TestSetEvaluator:
 
   def __init__(self, config, workdir: str, protocol: Optional[str] = None,
                split: Optional[data_pipeline.FrameSplit] = None):
-    """Reads the test split (``config.dataset.test_split``, or ``split`` when already open)."""
+    """Reads the test split (``config.data.test_split``, or ``split`` when already open)."""
     self.config = config
     if split is None:
-      split = trainer.open_dataset(config, workdir, config.dataset.test_split)
+      split = trainer.open_dataset(config, workdir, config.data.test_split)
     if split.depth_shape is None:
-      raise ValueError(f"the test split of {config.dataset.name!r} has no ground-truth depth")
-    self.protocol = protocol or ("synthetic" if config.dataset.name == "synthetic" else "folder")
+      raise ValueError(f"the test split of {config.data.name!r} has no ground-truth depth")
+    self.protocol = protocol or ("synthetic" if config.data.name == "synthetic" else "folder")
     frames, gts = [], []
-    for batch in data_pipeline.eval_batches(split, height=config.height, width=config.width,
-                                            global_batch_size=8, num_workers=1):
+    for batch in data_pipeline.eval_batches(
+        split,
+        height=config.data.height,
+        width=config.data.width,
+        global_batch_size=8,
+        num_workers=1):
       for i in np.flatnonzero(batch["_mask"]):
         frames.append(batch["frames"][i])
         h, w = batch["depth_hw"][i]
@@ -161,9 +170,9 @@ class TestSetEvaluator:
 
   def disparities(self, variables: Mapping[str, Any], model: str = "both") -> Dict[str, np.ndarray]:
     pred = predictor_lib.Predictor(
-        variables, model=model, height=self.config.height, width=self.config.width,
-        vfi_size=self.config.eval_vfi_size, batch_size=4,
-        metadata={"backbone": self.config.backbone})
+        variables, model=model, height=self.config.data.height, width=self.config.data.width,
+        vfi_size=self.config.teacher.eval_size, batch_size=4,
+        metadata={"backbone": self.config.model.backbone})
     return pred.predict(self.frames)
 
   def score(self, disps: np.ndarray) -> metrics_lib.MetricAccumulator:
@@ -178,12 +187,14 @@ def test_set_evaluator(config, workdir: str) -> Optional[TestSetEvaluator]:
   """The end-of-run evaluator: the synthetic world's test split, or a folder store's
   test split when it has one with depth (None, said in one line, when it has not).
   KITTI and Cityscapes are scored by ``experiments/evaluate.py`` with their protocols."""
-  name = config.dataset.name
+  name = config.data.name
   if name == "folder":
-    store, split = config.dataset.store_dir, config.dataset.test_split
+    store, split = config.data.store_dir, config.data.test_split
     if split not in data_pipeline.store_splits(store):
-      print(f"{store}: no {split!r} split, so the run ends without an evaluation (build the store "
-            f"with --split train=SEQ,... --split {split}=SEQ,... to hold sequences out)", flush=True)
+      print(
+          f"{store}: no {split!r} split, so the run ends without an evaluation (build the store "
+          f"with --split train=SEQ,... --split {split}=SEQ,... to hold sequences out)",
+          flush=True)
       return None
     opened = data_pipeline.open_split(store, split)
     if opened.depth_shape is None:
@@ -203,14 +214,15 @@ def eval_variables(variables: Mapping[str, Any], config, train_vfi=None) -> Dict
   training teacher when its size is ``eval_vfi_size``.
   """
   out = dict(variables)
-  if config.eval_vfi_weights:
-    out["vfi"] = pretrained_io.load_pretrained(config.eval_vfi_weights)[0]["vfi"]
-  elif config.eval_vfi_size == config.vfi_size and train_vfi is not None:
+  if config.teacher.eval_weights:
+    out["vfi"] = pretrained_io.load_pretrained(config.teacher.eval_weights)[0]["vfi"]
+  elif config.teacher.eval_size == config.teacher.size and train_vfi is not None:
     out["vfi"] = jax.device_get(train_vfi)
   else:
-    raise ValueError(f"config.eval_vfi_weights is empty and the training teacher is IFRNet-"
-                     f"{config.vfi_size}, not eval_vfi_size={config.eval_vfi_size!r}: pass "
-                     "--config.eval_vfi_weights")
+    raise ValueError(
+        f"config.teacher.eval_weights is empty and the training teacher is IFRNet-"
+        f"{config.teacher.size}, not teacher.eval_size={config.teacher.eval_size!r}: pass "
+        "--config.teacher.eval_weights")
   return out
 
 
@@ -232,8 +244,10 @@ def write_pictures(workdir: str, evaluator: TestSetEvaluator, disps: Mapping[str
       depth = depth * metrics_lib.median_ratio(gt[mask], depth[mask])
       column.append(visualize.titled(visualize.colorize_depth(depth),
                                      f"{model} depth (median-scaled)"))
-      column.append(visualize.titled(visualize.colorize_error(visualize.abs_rel_map(gt, depth, mask)),
-                                     f"{model} Abs Rel error"))
+      column.append(
+          visualize.titled(
+              visualize.colorize_error(visualize.abs_rel_map(gt, depth, mask)),
+              f"{model} Abs Rel error"))
     column += [visualize.depth_colorbar(width), visualize.error_colorbar(width)]
     visualize.save_png(os.path.join(out_dir, f"test_{i:03d}.png"),
                        visualize.panels(column, axis=0, gap=2))
@@ -264,7 +278,7 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
 
   A run that has already finished is left as it is (its saved table is
   printed and returned) unless ``reevaluate``. ``vfi_base``: the teacher's
-  pre-training config, needed with ``config.pretrain_vfi`` (``teacher_config``).
+  pre-training config, needed with ``config.teacher.pretrain`` (``teacher_config``).
   """
   workdir = os.path.abspath(workdir)
   check_workdir(config, workdir, vfi_base)
@@ -291,7 +305,7 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
     return {}
 
   # Final table: the trained model next to the two baselines.
-  print(f"\nevaluating on the held-out {config.dataset.test_split!r} split: its "
+  print(f"\nevaluating on the held-out {config.data.test_split!r} split: its "
         f"{len(evaluator.gts)} interior frames (a frame is scored when it has a previous and a "
         "next one, which the multi-frame model needs) ...", flush=True)
   trained_eval = eval_variables(variables_from_state(state), config, state.vfi)
@@ -299,16 +313,17 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
   results = {"single-frame (trained)": evaluator.score(disps["disp"]),
              "multi-frame (trained)": evaluator.score(disps["disp_mf"])}
   nets = trainer.build_networks(config)
-  fresh = nets.init(jax.random.split(jax.random.PRNGKey(config.seed))[0], config.height,
-                    config.width)
+  fresh = nets.init(jax.random.split(jax.random.PRNGKey(config.seed))[0], config.data.height,
+                    config.data.width)
   fresh = eval_variables({k: v for k, v in fresh.items() if k != "vfi"}, config, state.vfi)
-  results["single-frame (untrained)"] = evaluator.score(evaluator.disparities(fresh, "single")["disp"])
-  results["constant depth"] = evaluator.score(np.full((len(evaluator.gts), config.height,
-                                                       config.width), 0.5, np.float32))
+  results["single-frame (untrained)"] = evaluator.score(
+      evaluator.disparities(fresh, "single")["disp"])
+  results["constant depth"] = evaluator.score(np.full((len(evaluator.gts), config.data.height,
+                                                       config.data.width), 0.5, np.float32))
   summary = {name: acc.to_json() for name, acc in results.items()}
   print(format_table(summary), flush=True)
   if jax.process_index() == 0:
     metrics_lib.dump_json(summary, os.path.join(workdir, RESULTS_FILE))
-    write_pictures(workdir, evaluator, disps, config.num_vis)
+    write_pictures(workdir, evaluator, disps, config.evals.num_vis)
     plot_losses(workdir)
   return summary

@@ -74,14 +74,6 @@ def step_decay_schedule(lr: float, steps_per_epoch: int, decay_epochs: Sequence[
   return schedule
 
 
-def warmup_schedule(main: Callable[[Array], Array], warmup_steps: int,
-                    warmup_lr: float) -> Callable[[Array], Array]:
-  """``warmup_lr`` for the first ``warmup_steps`` steps, then ``main(step)``."""
-  if warmup_steps <= 0:
-    return main
-  return lambda step: jnp.where(step < warmup_steps, jnp.float32(warmup_lr), main(step))
-
-
 def split_params(params: Mapping[str, Any]) -> Tuple[Any, Dict[str, Any]]:
   """(encoder params, the other trained networks' params)."""
   return params["encoder"], {k: v for k, v in params.items() if k != "encoder"}
@@ -114,6 +106,7 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
                use_affine: bool = True, objective: Callable = mono_vifi.compute_losses,
                smoothness_weight: float = 1e-3,
                lr_scales: Optional[Mapping[str, float]] = None,
+               objective_options: Optional[Mapping[str, Any]] = None,
                data_shards: int = 1) -> Tuple[TrainState, Dict[str, Array]]:
   """One optimiser step. Pure; bind the keyword arguments and ``jax.jit`` it.
 
@@ -129,6 +122,8 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
   warm-up uses it for the depth decoder; not official). ``data_shards`` is the
   number of devices the batch is sharded over (``jit_train_step`` sets it from
   its mesh): the networks then run data-parallel (``mono_vifi.map_calls``).
+  ``objective_options`` are further keyword arguments of the objective (e.g.
+  ``compute_losses``' ``virtual_targets`` and ``multi_frame``).
 
   Returns:
     ``(new_state, metrics)`` with every loss term by name, ``grad_norm`` (the
@@ -141,7 +136,7 @@ def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi
     loss, (new_stats, terms, _) = objective(
         params, state.batch_stats, state.vfi, batch, rng, nets=nets, lamda=lamda,
         use_affine=use_affine, smoothness_weight=smoothness_weight, train=True,
-        data_shards=data_shards)
+        data_shards=data_shards, **(objective_options or {}))
     return loss, (new_stats, terms)
 
   grads, (new_stats, terms) = jax.grad(loss_fn, has_aux=True)(state.params)

@@ -11,9 +11,10 @@ never interrupted.
 """
 
 import collections
+import dataclasses
 import os
 import time
-from typing import Any, Deque, Dict, Iterator, Tuple
+from typing import Any, Callable, Deque, Dict, Iterator, List, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -32,16 +33,18 @@ from mono_vifi_jax.models import pose as pose_lib
 # ---------------------------------------------------------------------------
 
 def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
-  """The ``FrameSplit`` of ``split`` for ``config.dataset`` (building the synthetic world if absent)."""
-  ds = config.dataset
+  """The ``FrameSplit`` of ``split`` for ``config.data`` (building the synthetic world if
+  absent)."""
+  ds = config.data
   if ds.name == "synthetic":
     from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
     root = ds.data_dir or os.path.join(workdir, "data")
     builder = synthetic_tfds.prepare(root, ds.synthetic_config)
     return data_pipeline.open_split(builder.data_dir, split)
   if not ds.store_dir:
-    raise ValueError(f"config.dataset.store_dir is empty for dataset {ds.name!r}: build the store once "
-                     "with `python experiments/build_dataset.py` and pass its directory")
+    raise ValueError(
+        f"config.data.store_dir is empty for dataset {ds.name!r}: build the store once "
+        "with `python experiments/build_dataset.py` and pass its directory")
   return data_pipeline.open_split(ds.store_dir, split)
 
 
@@ -74,58 +77,164 @@ def on_devices(batches: Iterator[Dict[str, np.ndarray]], sharding,
 # ---------------------------------------------------------------------------
 
 def load_vfi(config: ml_collections.ConfigDict, nets: mono_vifi.Networks, fresh: Dict[str, Any]):
-  """The teacher's variables: from ``config.vfi_weights`` (a pretrained dir), or fresh with a warning."""
-  if config.vfi_weights:
-    networks, meta = pretrained_io.load_pretrained(config.vfi_weights)
+  """The teacher's variables: from ``config.teacher.weights`` (a pretrained dir), or fresh
+  (``config.teacher.allow_random``)."""
+  if config.teacher.weights:
+    networks, meta = pretrained_io.load_pretrained(config.teacher.weights)
     if "vfi" not in networks:
-      raise ValueError(f"{config.vfi_weights}: has no 'vfi' network (has {sorted(networks)})")
+      raise ValueError(f"{config.teacher.weights}: has no 'vfi' network (has {sorted(networks)})")
     size = meta.get("vfi_size")
     if size and size != nets.vfi.size:
-      raise ValueError(f"{config.vfi_weights}: holds an IFRNet-{size}, but config.vfi_size is "
-                       f"{nets.vfi.size!r}")
+      raise ValueError(
+          f"{config.teacher.weights}: holds an IFRNet-{size}, but config.teacher.size is "
+          f"{nets.vfi.size!r}")
     return networks["vfi"]
-  if not config.allow_random_vfi:
-    raise ValueError("config.vfi_weights is empty: pre-train IFRNet with experiments/train_vfi.py (or "
-                     "convert official weights) and pass the directory, or set "
-                     "--config.allow_random_vfi=True for a smoke test")
+  if not config.teacher.allow_random:
+    raise ValueError(
+        "config.teacher.weights is empty: pre-train IFRNet with experiments/train_vfi.py (or "
+        "convert official weights) and pass the directory, or set "
+        "--config.teacher.allow_random=True for a smoke test")
   return fresh["vfi"]
 
 
 def initial_variables(config: ml_collections.ConfigDict, nets: mono_vifi.Networks, rng):
-  """Fresh variables, overwritten by ``config.init_weights`` (any subset of the networks).
+  """Fresh variables, overwritten by ``config.model.init_weights`` (any subset of the networks).
 
-  ``config.init_pose_translation`` (when set) starts the pose decoder from that
+  ``config.model.init_pose_translation`` (when set) starts the pose decoder from that
   constant motion (``models.pose.constant_motion_params``) before the weights
   are loaded, so loaded pose weights win.
   """
-  prior = tuple(config.get("init_pose_translation", ()))
+  prior = tuple(config.model.init_pose_translation)
   if prior and len(prior) != 3:
-    raise ValueError(f"config.init_pose_translation must be empty or (tx, ty, tz), got {prior!r}")
-  variables = nets.init(rng, config.height, config.width)
+    raise ValueError(
+        f"config.model.init_pose_translation must be empty or (tx, ty, tz), got {prior!r}")
+  variables = nets.init(rng, config.data.height, config.data.width)
   if prior:
     pose = variables["pose"]
     variables["pose"] = {**pose, "params": pose_lib.constant_motion_params(pose["params"], prior)}
-  if config.init_weights:
-    loaded, _ = pretrained_io.load_pretrained(config.init_weights)
+  if config.model.init_weights:
+    loaded, _ = pretrained_io.load_pretrained(config.model.init_weights)
     for name, value in loaded.items():
       if name in variables and name != "vfi":
         ref = jax.tree_util.tree_structure(variables[name])
         if jax.tree_util.tree_structure(value) != ref:
-          raise ValueError(f"{config.init_weights}: network {name!r} does not fit the "
-                           f"{config.backbone} model")
+          raise ValueError(f"{config.model.init_weights}: network {name!r} does not fit the "
+                           f"{config.model.backbone} model")
         variables[name] = value
   variables["vfi"] = load_vfi(config, nets, variables)
   return variables
 
 
 def build_networks(config: ml_collections.ConfigDict) -> mono_vifi.Networks:
-  """The networks of ``config.backbone`` at ``config.height × config.width``."""
+  """The networks of ``config.model.backbone`` at ``config.data.height × config.data.width``."""
   dtypes = {"float32": None, "bfloat16": jnp.bfloat16}
-  if config.dtype not in dtypes:
-    raise ValueError(f"config.dtype must be one of {sorted(dtypes)}, got {config.dtype!r}")
-  return mono_vifi.Networks.build(config.backbone, height=config.height, width=config.width,
-                                  vfi_size=config.vfi_size, dtype=dtypes[config.dtype],
-                                  use_pi=config.use_pi)
+  if config.model.dtype not in dtypes:
+    raise ValueError(
+        f"config.model.dtype must be one of {sorted(dtypes)}, got {config.model.dtype!r}")
+  return mono_vifi.Networks.build(
+      config.model.backbone,
+      height=config.data.height,
+      width=config.data.width,
+      vfi_size=config.teacher.size,
+      dtype=dtypes[config.model.dtype],
+      use_pi=config.model.use_pi)
+
+
+# ---------------------------------------------------------------------------
+# Phases
+# ---------------------------------------------------------------------------
+
+# What a phase may do to the parameters when it starts (``config.phases.<name>.init``).
+PHASE_INITS = {"multi_from_single": mono_vifi.multi_from_single}
+
+
+@dataclasses.dataclass(frozen=True)
+class Phase:
+  """One stage of a run: from step ``start`` until the next phase starts.
+
+  Attributes:
+    name: its key in ``config.phases``.
+    objective: a key of ``mono_vifi.OBJECTIVES``.
+    start: its first step.
+    lr: a constant learning rate, or 0 for ``config.optim.lr`` with its decay.
+    lr_scales: ``((network, multiplier), ...)`` of that rate.
+    init: a key of ``PHASE_INITS`` applied to the parameters at ``start``, or "".
+  """
+  name: str
+  objective: str
+  start: int
+  lr: float = 0.0
+  lr_scales: Tuple[Tuple[str, float], ...] = ()
+  init: str = ""
+
+  @property
+  def step_key(self):
+    """Phases with the same key train alike and share one compiled step."""
+    return (self.objective, self.lr_scales)
+
+  def describe(self) -> str:
+    rate = f"lr {self.lr:g}" if self.lr > 0 else "config.optim.lr and its decay"
+    scales = "".join(f", {n} at {m:g}x" for n, m in self.lr_scales)
+    return f"the {self.objective} objective at {rate}{scales}"
+
+
+def phases(config: ml_collections.ConfigDict) -> List[Phase]:
+  """``config.phases`` as ``Phase``s in the order of their starts (``ValueError`` for a bad one)."""
+  out = []
+  for name, p in config.phases.items():
+    where = f"config.phases.{name}"
+    if p.objective not in mono_vifi.OBJECTIVES:
+      raise ValueError(f"{where}.objective must be one of {sorted(mono_vifi.OBJECTIVES)}, got "
+                       f"{p.objective!r}")
+    if p.init and p.init not in PHASE_INITS:
+      raise ValueError(f"{where}.init must be '' or one of {sorted(PHASE_INITS)}, got {p.init!r}")
+    scales = tuple(sorted((str(k), float(v)) for k, v in dict(p.lr_scales).items()))
+    unknown = [k for k, _ in scales if k not in mono_vifi.TRAINED]
+    if unknown:
+      raise ValueError(f"{where}.lr_scales names {unknown}, not trained networks "
+                       f"{list(mono_vifi.TRAINED)}")
+    if p.lr < 0:
+      raise ValueError(f"{where}.lr must be >= 0 (0: config.optim.lr), got {p.lr}")
+    out.append(Phase(name, p.objective, int(p.start), float(p.lr), scales, p.init))
+  out.sort(key=lambda p: p.start)
+  if not out or out[0].start != 0:
+    raise ValueError(f"config.phases: the first phase must start at step 0, got "
+                     f"{[(p.name, p.start) for p in out]}")
+  starts = [p.start for p in out]
+  if len(set(starts)) != len(starts):
+    raise ValueError(f"config.phases: two phases start at the same step: "
+                     f"{[(p.name, p.start) for p in out]}")
+  return out
+
+
+def phase_at(run_phases: Sequence[Phase], step: int) -> Phase:
+  """The phase that step ``step`` belongs to."""
+  return [p for p in run_phases if p.start <= step][-1]
+
+
+def phase_schedule(run_phases: Sequence[Phase], main: Callable[[Any], Any]) -> Callable[[Any], Any]:
+  """The learning rate of each step: its phase's constant ``lr``, or ``main(step)``."""
+  if all(p.lr == 0 for p in run_phases):
+    return main
+
+  def schedule(step):
+    lr = main(step)
+    for p, end in zip(run_phases, [q.start for q in run_phases[1:]] + [None]):
+      if p.lr > 0:
+        inside = step >= p.start if end is None else (step >= p.start) & (step < end)
+        lr = jnp.where(inside, jnp.float32(p.lr), lr)
+    return lr
+  return schedule
+
+
+def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
+  """``train_step``'s keyword arguments of the objective, from ``config.loss``."""
+  mono_vifi.loss_selection(config.loss.virtual_targets, config.loss.multi_frame,
+                           config.loss.use_affine)  # refuses a combination that does not exist
+  return {"lamda": config.loss.lamda, "use_affine": config.loss.use_affine,
+          "smoothness_weight": config.loss.smoothness_weight,
+          "objective_options": {"virtual_targets": config.loss.virtual_targets,
+                                "multi_frame": config.loss.multi_frame}}
 
 
 # ---------------------------------------------------------------------------
@@ -141,7 +250,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     workdir: run directory: config.json, checkpoints/, metrics.jsonl,
       tensorboard/, pictures.
     evaluate_fn: optional ``f(state, nets, step) -> {name: value}`` run at the end of
-      each ``config.eval_every_epochs`` epochs, every ``config.eval_every_steps``
+      each ``config.evals.every_epochs`` epochs, every ``config.evals.every_steps``
       steps (if > 0) and at the end.
 
   Returns:
@@ -151,27 +260,32 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   ckpt_lib.config_changes(workdir, config.to_dict())  # refuse a changed config before any write
 
   # Data.
-  split = open_dataset(config, workdir, config.dataset.train_split)
+  split = open_dataset(config, workdir, config.data.train_split)
   pipe = data_pipeline.TrainPipeline(
-      split, height=config.height, width=config.width, global_batch_size=config.batch_size,
-      seed=config.seed, process_index=jax.process_index(), process_count=jax.process_count(),
-      use_affine=config.use_affine, shared_color_jitter=config.shared_color_jitter,
-      num_workers=config.num_workers or None)
+      split,
+      height=config.data.height,
+      width=config.data.width,
+      global_batch_size=config.data.batch_size,
+      seed=config.seed,
+      process_index=jax.process_index(),
+      process_count=jax.process_count(),
+      use_affine=config.loss.use_affine,
+      shared_color_jitter=config.data.shared_color_jitter,
+      num_workers=config.data.num_workers or None)
   steps_per_epoch = pipe.steps_per_epoch
-  total_steps = config.total_steps if config.total_steps > 0 else steps_per_epoch * config.num_epochs
+  total_steps = (config.optim.total_steps if config.optim.total_steps > 0 else
+                 steps_per_epoch * config.optim.num_epochs)
 
   # Networks, state, mesh.
   nets = build_networks(config)
-  tx = ts.make_optimizer(config.lr, weight_decay=config.weight_decay)
-  warmup = config.get("warmup_monocular_steps", 0)
-  depth_lr_scale = config.get("warmup_depth_lr_scale", 1.0)
-  schedule = ts.warmup_schedule(
-      ts.step_decay_schedule(config.lr, steps_per_epoch, list(config.decay_epochs)), warmup,
-      config.get("warmup_lr", config.lr))
+  tx = ts.make_optimizer(config.optim.lr, weight_decay=config.optim.weight_decay)
+  run_phases = phases(config)
+  schedule = phase_schedule(run_phases, ts.step_decay_schedule(
+      config.optim.lr, steps_per_epoch, list(config.optim.decay_epochs)))
   mesh = ts.make_data_mesh()
   batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-  if config.batch_size % jax.device_count():
-    raise ValueError(f"config.batch_size={config.batch_size} is not divisible by the "
+  if config.data.batch_size % jax.device_count():
+    raise ValueError(f"config.data.batch_size={config.data.batch_size} is not divisible by the "
                      f"{jax.device_count()} devices")
   rng = jax.random.PRNGKey(config.seed)
   init_rng, state_rng = jax.random.split(rng)
@@ -184,43 +298,44 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     state = checkpointer.restore(state)
   start = int(jax.device_get(state.step))
 
-  # One jitted step per objective: the monocular warm-up (if any), then Mono-ViFI.
-  # Only the Mono-ViFI objective sees the shared encoder twice (docs/conventions.md §2).
-  step_fns = {objective: ts.jit_train_step(
-      mesh=mesh, nets=nets, tx=tx, schedule=schedule, clip_norm=config.clip_norm,
-      encoder_double_update=config.encoder_double_update and objective == "mono_vifi",
-      lamda=config.lamda, use_affine=config.use_affine,
-      smoothness_weight=config.smoothness_weight, objective=mono_vifi.OBJECTIVES[objective],
-      lr_scales=({"depth": depth_lr_scale} if objective == "monocular" and depth_lr_scale != 1.0
-                 else None)) for objective in ("monocular", "mono_vifi")}
-  objective_of = lambda step: "monocular" if step < warmup else "mono_vifi"
+  # One jitted step per phase (phases that train alike share it). Only the
+  # Mono-ViFI objective sees the shared encoder twice (docs/conventions.md §2).
+  step_fns = {}
+  for p in run_phases:
+    if p.step_key not in step_fns:
+      step_fns[p.step_key] = ts.jit_train_step(
+          mesh=mesh, nets=nets, tx=tx, schedule=schedule, clip_norm=config.optim.clip_norm,
+          encoder_double_update=config.optim.encoder_double_update and p.objective == "mono_vifi",
+          objective=mono_vifi.OBJECTIVES[p.objective], lr_scales=dict(p.lr_scales) or None,
+          **loss_options(config))
 
   writer = metric_writer.MetricWriter(workdir, total_steps, start)
-  writer.print(f"training {total_steps} steps ({steps_per_epoch} per epoch, batch "
-               f"{config.batch_size}, {config.height}x{config.width}) on {jax.device_count()} "
-               f"{jax.devices()[0].platform} device(s); starting at step {start}")
+  writer.print(
+      f"training {total_steps} steps ({steps_per_epoch} per epoch, batch "
+      f"{config.data.batch_size}, {config.data.height}x{config.data.width}) on "
+      f"{jax.device_count()} "
+      f"{jax.devices()[0].platform} device(s); starting at step {start}")
+  for p, end in zip(run_phases, [q.start for q in run_phases[1:]] + [total_steps]):
+    if end > start and p.start < total_steps:
+      writer.print(f"steps {p.start}-{min(end, total_steps)}: phase {p.name!r}, {p.describe()}")
   last: Dict[str, float] = {}
-  if warmup > start:
-    writer.print(f"steps {start}-{min(warmup, total_steps)}: monocular warm-up at lr "
-                 f"{config.get('warmup_lr', config.lr):g} (config.warmup_monocular_steps), depth "
-                 f"decoder at {depth_lr_scale:g}x that rate")
   metrics = None
   compiled = {}
   try:
     batches = on_devices(pipe.iterate(start, total_steps - start), batch_sharding)
     for step, batch in zip(range(start, total_steps), batches):
-      objective = objective_of(step)
-      if step == warmup > 0 and config.get("warmup_init_multi_from_single", False):
-        state = ts.replicate(jax.device_get(
-            state.replace(params=mono_vifi.multi_from_single(state.params))), mesh)
-        writer.print(f"step {step}: the multi-frame decoder and fusion start as the single-frame "
-                     "model (config.warmup_init_multi_from_single)")
-      if objective not in compiled:
+      p = phase_at(run_phases, step)
+      if step == p.start and p.init:
+        state = ts.replicate(
+            jax.device_get(state.replace(params=PHASE_INITS[p.init](state.params))), mesh)
+        writer.print(f"step {step}: phase {p.name!r} starts with {p.init} "
+                     f"(config.phases.{p.name}.init)")
+      if p.step_key not in compiled:
         t_compile = time.time()
-        compiled[objective] = step_fns[objective].lower(state, batch).compile()
-        writer.print(f"compiled the {objective} train step in {time.time() - t_compile:.1f} s")
-        ts.host_barrier(f"train_step_compiled_{objective}")
-      state, metrics = compiled[objective](state, batch)
+        compiled[p.step_key] = step_fns[p.step_key].lower(state, batch).compile()
+        writer.print(f"compiled the {p.objective} train step in {time.time() - t_compile:.1f} s")
+        ts.host_barrier(f"train_step_compiled_{len(compiled)}")
+      state, metrics = compiled[p.step_key](state, batch)
       done = step + 1
       end_of_epoch = done % steps_per_epoch == 0
       save_now = done % config.checkpoint_every == 0 or end_of_epoch or done == total_steps
@@ -233,8 +348,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
         checkpointer.save(done, state)
       if evaluate_fn is not None and (
           done == total_steps
-          or (config.get("eval_every_steps", 0) > 0 and done % config.eval_every_steps == 0)
-          or (end_of_epoch and (done // steps_per_epoch) % config.eval_every_epochs == 0)):
+          or (config.evals.every_steps > 0 and done % config.evals.every_steps == 0)
+          or (end_of_epoch and (done // steps_per_epoch) % config.evals.every_epochs == 0)):
         results = evaluate_fn(state, nets, done)
         writer.write(done, results, prefix="eval/")
         writer.print(f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in results.items()))

@@ -208,9 +208,10 @@ def jit_train_step(key: _StepKey):
 
 
 def step_key(config, total_steps: int, mesh) -> _StepKey:
-  return _StepKey(str(config.vfi_size), float(config.lr), float(config.eta_min), int(total_steps),
-                  float(config.b1), float(config.b2), float(config.eps),
-                  float(config.weight_decay), float(config.clip_grad), mesh)
+  return _StepKey(
+      str(config.model.size), float(config.optim.lr), float(config.optim.eta_min), int(total_steps),
+      float(config.optim.b1), float(config.optim.b2), float(config.optim.eps),
+      float(config.optim.weight_decay), float(config.optim.clip_norm), mesh)
 
 
 # ----------------------------------------------------------------------------
@@ -278,7 +279,8 @@ class SyntheticMidframes:
     self.gap, self.height, self.width = float(gap), int(height), int(width)
     self._scenes = [synthetic.make_scene(int(s)) for s in seeds]
     self._starts = [(i, t) for i in range(len(self._scenes)) for t in range(int(frames))]
-    self.split = types.SimpleNamespace(name=f"synthetic worlds {list(seeds)} at a {gap:g}-frame gap")
+    self.split = types.SimpleNamespace(
+        name=f"synthetic worlds {list(seeds)} at a {gap:g}-frame gap")
 
   def __len__(self) -> int:
     return len(self._starts)
@@ -375,7 +377,8 @@ class VFIInput:
 
   def permutation(self, epoch: int) -> np.ndarray:
     if self._perm[0] != epoch:
-      self._perm = (epoch, np.random.default_rng(self.seed + int(epoch)).permutation(len(self.reader)))
+      self._perm = (epoch,
+                    np.random.default_rng(self.seed + int(epoch)).permutation(len(self.reader)))
     return self._perm[1]
 
   def positions(self, step: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -445,7 +448,8 @@ def _eval_fn(size: str, mesh) -> Callable:
       return mse(pred), mse(average)
 
     replicated, sharded = shardings(mesh)
-    _EVAL_CACHE[key] = xla_options.jit(fn, in_shardings=(replicated, sharded), out_shardings=replicated)
+    _EVAL_CACHE[key] = xla_options.jit(
+        fn, in_shardings=(replicated, sharded), out_shardings=replicated)
   return _EVAL_CACHE[key]
 
 
@@ -566,19 +570,21 @@ def open_splits(config, workdir: str) -> Tuple[pipeline.FrameSplit, Optional[pip
   ``"kitti"``/``"cityscapes"``/``"folder"`` open the frame store at
   ``data_dir`` (the directory ``experiments/build_dataset.py`` printed).
   """
-  if config.dataset not in DATASETS:
-    raise ValueError(f"dataset must be one of {DATASETS}, got {config.dataset!r}")
-  if config.dataset == "synthetic":
+  if config.data.name not in DATASETS:
+    raise ValueError(f"config.data.name must be one of {DATASETS}, got {config.data.name!r}")
+  if config.data.name == "synthetic":
     from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
-    root = config.data_dir or os.path.join(workdir, "data")
-    store = synthetic_tfds.prepare(root, config.synthetic_config).data_dir
+    root = config.data.data_dir or os.path.join(workdir, "data")
+    store = synthetic_tfds.prepare(root, config.data.synthetic_config).data_dir
   else:
-    if not config.data_dir:
-      raise ValueError(f"dataset={config.dataset!r} needs --config.data_dir=<frame store directory> "
-                       "(the directory experiments/build_dataset.py printed)")
-    store = config.data_dir
-  train = pipeline.open_split(store, config.split)
-  evaluation = pipeline.open_split(store, config.eval_split) if config.eval_split else None
+    if not config.data.data_dir:
+      raise ValueError(
+          f"data.name={config.data.name!r} needs --config.data.data_dir=<frame store directory> "
+          "(the directory experiments/build_dataset.py printed)")
+    store = config.data.data_dir
+  train = pipeline.open_split(store, config.data.train_split)
+  evaluation = pipeline.open_split(store,
+                                   config.data.eval_split) if config.data.eval_split else None
   return train, evaluation
 
 
@@ -591,10 +597,20 @@ def _write_weights(workdir: str, params: Any, config, step: int) -> str:
   final = os.path.join(os.path.abspath(workdir), WEIGHTS_DIR)
   tmp = final + ".tmp"
   shutil.rmtree(tmp, ignore_errors=True)
-  pretrained_io.save_pretrained(tmp, {"vfi": {"params": jax.device_get(params)}}, metadata={
-      "vfi_size": config.vfi_size, "height": config.height, "width": config.width,
-      "step": int(step), "dataset": config.dataset, "source": "mono_vifi_jax.vfi_training",
-      "config_total_steps": int(config.total_steps), "config_num_epochs": int(config.num_epochs)})
+  pretrained_io.save_pretrained(
+      tmp, {"vfi": {
+          "params": jax.device_get(params)
+      }},
+      metadata={
+          "vfi_size": config.model.size,
+          "height": config.data.height,
+          "width": config.data.width,
+          "step": int(step),
+          "dataset": config.data.name,
+          "source": "mono_vifi_jax.vfi_training",
+          "config_total_steps": int(config.optim.total_steps),
+          "config_num_epochs": int(config.optim.num_epochs)
+      })
   shutil.rmtree(final, ignore_errors=True)
   os.replace(tmp, final)
   return final
@@ -610,7 +626,7 @@ def finished_run(workdir: str, config) -> Optional[Dict[str, Any]]:
   with open(meta_path) as f:
     meta = json.load(f)
   if (meta.get("config_total_steps"), meta.get("config_num_epochs")) != (
-      int(config.total_steps), int(config.num_epochs)):
+      int(config.optim.total_steps), int(config.optim.num_epochs)):
     return None  # written by a run of another length (or by an older version)
   step = meta["step"]
   ev = None
@@ -618,7 +634,7 @@ def finished_run(workdir: str, config) -> Optional[Dict[str, Any]]:
   if os.path.exists(eval_path):
     with open(eval_path) as f:
       ev = json.load(f)
-  elif config.get("eval_split"):
+  elif config.data.eval_split:
     return None  # interrupted between the weights and the evaluation
   return {"state": None, "total_steps": step, "eval": ev, "weights_dir": weights}
 
@@ -650,18 +666,21 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
   train_split, eval_split = open_splits(config, workdir)
   mesh = make_mesh()
   n_dev = mesh.devices.size
-  if config.batch_size % n_dev:
-    raise ValueError(f"batch_size {config.batch_size} must be a multiple of the {n_dev} devices")
-  crop = (int(config.crop_height), int(config.crop_width))
+  if config.data.batch_size % n_dev:
+    raise ValueError(
+        f"batch_size {config.data.batch_size} must be a multiple of the {n_dev} devices")
+  crop = (int(config.data.crop_height), int(config.data.crop_width))
   fh, fw = ifrnet.internal_size(*crop)
   if fh % ifrnet.INTERNAL_MULTIPLE or fw % ifrnet.INTERNAL_MULTIPLE:
-    raise ValueError(f"crop {crop[0]}x{crop[1]} gives the IFRNet internal size {fh}x{fw}; both must "
-                     f"be multiples of {ifrnet.INTERNAL_MULTIPLE}")
-  reader = TripletReader(train_split, config.height, config.width, cache=config.cache_frames)
-  data = VFIInput(reader, crop=crop, global_batch_size=config.batch_size, seed=config.seed,
+    raise ValueError(
+        f"crop {crop[0]}x{crop[1]} gives the IFRNet internal size {fh}x{fw}; both must "
+        f"be multiples of {ifrnet.INTERNAL_MULTIPLE}")
+  reader = TripletReader(
+      train_split, config.data.height, config.data.width, cache=config.data.cache_frames)
+  data = VFIInput(reader, crop=crop, global_batch_size=config.data.batch_size, seed=config.seed,
                   process_index=jax.process_index(), process_count=jax.process_count(),
-                  num_workers=config.num_workers)
-  total_steps = int(config.total_steps) or int(config.num_epochs) * data.steps_per_epoch
+                  num_workers=config.data.num_workers)
+  total_steps = int(config.optim.total_steps) or int(config.optim.num_epochs) * data.steps_per_epoch
   step_fn, tx, _ = jit_train_step(step_key(config, total_steps, mesh))
   replicated, sharded = shardings(mesh)
 
@@ -669,14 +688,14 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
   latest = ckpt.latest_step()
   checkpoint.save_config(workdir, config.to_dict(), step=latest, root=root)
   if latest is None:
-    if config.init_weights:
-      params = load_init_params(config.init_weights, config.vfi_size)
+    if config.model.init_weights:
+      params = load_init_params(config.model.init_weights, config.model.size)
     else:
-      params = init_params(config.vfi_size, config.seed)
+      params = init_params(config.model.size, config.seed)
     state = jax.device_put(create_train_state(params, tx, config.seed), replicated)
   else:
     # Only shapes, dtypes and shardings of the template matter.
-    template = jax.eval_shape(lambda: create_train_state(init_params(config.vfi_size, 0), tx, 0))
+    template = jax.eval_shape(lambda: create_train_state(init_params(config.model.size, 0), tx, 0))
     template = jax.tree_util.tree_map(
         lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), template)
     state = ckpt.restore(template, latest)
@@ -684,7 +703,7 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
   end = total_steps if stop_at is None else min(total_steps, int(stop_at))
 
   writer = metric_writer.MetricWriter(workdir, total_steps, initial_step=start, desc="vfi")
-  writer.print(f"IFRNet-{config.vfi_size} on {train_split.name}: {len(train_split)} triplets, "
+  writer.print(f"IFRNet-{config.model.size} on {train_split.name}: {len(train_split)} triplets, "
                f"{data.steps_per_epoch} steps/epoch, steps {start} -> {end} of {total_steps}"
                + (f" (resumed from {latest})" if latest is not None else ""))
   try:
@@ -713,10 +732,10 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
     result["weights_dir"] = _write_weights(workdir, state.params, config, step)
     writer.print(f"final IFRNet weights: {result['weights_dir']}")
     if eval_split is not None:  # every process takes part in the sharded evaluation
-      ev_reader = TripletReader(eval_split, config.height, config.width, cache=False)
-      ev = evaluate_psnr(state.params, ev_reader, size=config.vfi_size,
-                         batch_size=_round_up(config.eval_batch_size, n_dev), mesh=mesh,
-                         max_samples=config.eval_max_samples)
+      ev_reader = TripletReader(eval_split, config.data.height, config.data.width, cache=False)
+      ev = evaluate_psnr(state.params, ev_reader, size=config.model.size,
+                         batch_size=_round_up(config.data.eval_batch_size, n_dev), mesh=mesh,
+                         max_samples=config.data.eval_max_samples)
       ev.update(step=step, split=eval_split.name)
       writer.write(step, {k: ev[k] for k in ("psnr", "psnr_average_baseline")}, prefix="eval/")
       writer.print(f"eval on {eval_split.name} ({ev['num_samples']} triplets): PSNR "

@@ -27,20 +27,20 @@ CHECKPOINT_EVERY = 2
 
 def config(data_dir, total_steps):
   c = synthetic_demo.get_config()
-  c.dataset.synthetic_config = "tiny"
-  c.dataset.data_dir = data_dir
-  c.height, c.width = 32, 64
-  c.batch_size = 2
-  c.total_steps = total_steps
-  c.warmup_monocular_steps = WARMUP
-  c.warmup_lr = 3e-4
-  c.lr = 1e-4
-  c.pretrain_vfi = False
-  c.allow_random_vfi = True
+  c.data.synthetic_config = "tiny"
+  c.data.data_dir = data_dir
+  c.data.height, c.data.width = 32, 64
+  c.data.batch_size = 2
+  c.optim.total_steps = total_steps
+  c.phases.main.start = WARMUP
+  c.phases.warmup.lr = 3e-4
+  c.optim.lr = 1e-4
+  c.teacher.pretrain = False
+  c.teacher.allow_random = True
   c.log_every = 1
   c.checkpoint_every = CHECKPOINT_EVERY
   c.keep_checkpoints = 1  # ~250 MB each (ResNet18s, IFRNet-S, AdamW moments)
-  c.num_workers = 2
+  c.data.num_workers = 2
   return c
 
 

@@ -35,8 +35,10 @@ def test_profile_finds_the_convolutions_of_a_gradient():
 
 
 def test_networks_are_named_from_op_names():
-  assert profile_step.network("jit(train_step)/jvp(vmap(IFRNet))/encoder/conv") == "IFRNet (teacher)"
-  assert profile_step.network("jit(train_step)/transpose(jvp(vmap(DepthDecoder)))/x") == "depth decoders"
+  assert profile_step.network(
+      "jit(train_step)/jvp(vmap(IFRNet))/encoder/conv") == "IFRNet (teacher)"
+  assert profile_step.network(
+      "jit(train_step)/transpose(jvp(vmap(DepthDecoder)))/x") == "depth decoders"
   assert profile_step.pass_of("jit(train_step)/transpose(jvp(vmap(DepthDecoder)))/x") == "backward"
   assert profile_step.family({"fusion", "gather", "add"}) == "gather"
   assert profile_step.family({"add", "multiply"}) == "elementwise"
@@ -45,7 +47,7 @@ def test_networks_are_named_from_op_names():
 def test_inference_benchmarks_compile_and_run_at_a_small_size():
   config = depth.get_config("ResNet18_KITTI_MR")
   with config.unlocked():
-    config.height, config.width = 64, 192
+    config.data.height, config.data.width = 64, 192
   for mode in benchmarking.INFERENCE_MODES:
     run, compiled, compile_s = benchmarking.compile_inference(config, mode)
     assert compile_s > 0 and "convolution" in compiled.as_text()

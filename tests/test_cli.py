@@ -18,19 +18,23 @@ VFI_BASE = vfi.get_config("synthetic")  # the demo's teacher recipe, as train.py
 
 def test_a_misspelled_field_names_the_closest_real_ones():
   config = synthetic_demo.get_config()
-  with pytest.raises(cli.UsageError, match=r"no field 'learning_rate'; the closest are --config\.lr"):
+  with pytest.raises(
+      cli.UsageError, match=r"no field 'learning_rate'; the closest are --config\.optim\.lr"):
     cli.check_overrides(config, ["--config.learning_rate=1e-3"])
-  with pytest.raises(cli.UsageError, match=r"closest are --config\.dataset\.store_dir"):
-    cli.check_overrides(config, ["--config.dataset.stor_dir", "x"])
-  cli.check_overrides(config, ["--config.lr=1e-3", "--config.dataset.store_dir=x", "--workdir=w"])
+  with pytest.raises(cli.UsageError, match=r"closest are --config\.data\.store_dir"):
+    cli.check_overrides(config, ["--config.data.stor_dir", "x"])
+  cli.check_overrides(config,
+                      ["--config.optim.lr=1e-3", "--config.data.store_dir=x", "--workdir=w"])
 
 
 def test_every_base_field_has_a_meaning():
   config = common.base_config()
-  assert set(cli.config_fields(config)) == set(common.FIELD_HELP)
+  fields = cli.config_fields(config)
+  assert {n for n in fields if not n.startswith("phases.")} | {"phases"} == set(common.FIELD_HELP)
   text = cli.describe_config(config, common.FIELD_HELP)
-  assert "lr = 0.0001" in text and "AdamW learning rate" in text
-  assert "dataset.store_dir = ''" in text
+  assert "optim.lr = 0.0001" in text and "AdamW learning rate" in text
+  assert "data.store_dir = ''" in text
+  assert "phases.main.objective = 'mono_vifi'" in text and "the run's stages" in text
 
 
 def test_input_errors_are_one_line(capsys):
@@ -43,7 +47,7 @@ def test_input_errors_are_one_line(capsys):
 
 
 def test_train_script_usage_errors_are_one_line(tmp_path):
-  for args, want in ((["--config.learning_rate=1e-3"], "--config.lr"),
+  for args, want in ((["--config.learning_rate=1e-3"], "--config.optim.lr"),
                      (["--config", "configs/missing.py"], "no config file 'configs/missing.py'")):
     out = subprocess.run([sys.executable, "experiments/train.py", *args,
                           f"--workdir={tmp_path / 'w'}"], cwd=ROOT, capture_output=True, text=True,
@@ -52,31 +56,35 @@ def test_train_script_usage_errors_are_one_line(tmp_path):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and want in lines[0], out.stderr
     assert not (tmp_path / "w").exists()
-  out = subprocess.run([sys.executable, "experiments/train.py", "--print_config",
-                        "--config.lr=3e-4"], cwd=ROOT, capture_output=True, text=True, timeout=300,
-                       check=True)
-  assert "lr = 0.0003" in out.stdout and "# AdamW learning rate" in out.stdout
+  out = subprocess.run(
+      [sys.executable, "experiments/train.py", "--print_config", "--config.optim.lr=3e-4"],
+      cwd=ROOT,
+      capture_output=True,
+      text=True,
+      timeout=300,
+      check=True)
+  assert "optim.lr = 0.0003" in out.stdout and "# AdamW learning rate" in out.stdout
 
 
 def _demo(tmp_path):
   c = synthetic_demo.get_config()
-  c.dataset.data_dir = str(tmp_path / "data")
+  c.data.data_dir = str(tmp_path / "data")
   return c
 
 
 def test_a_changed_config_is_refused_before_the_teacher_is_touched(tmp_path):
   """The demo pre-trains its teacher first; a refused resume must not reach it."""
-  with pytest.raises(ValueError, match="pretrain_vfi needs the teacher's pre-training config"):
+  with pytest.raises(ValueError, match="teacher.pretrain needs the teacher's pre-training config"):
     run.teacher_config(_demo(tmp_path), str(tmp_path / "run"))
   wd = tmp_path / "run"
   config, vfi_config = run.teacher_config(_demo(tmp_path), str(wd), VFI_BASE)
-  assert config.vfi_weights == str(wd / "vfi" / "vfi_weights") and vfi_config is not None
+  assert config.teacher.weights == str(wd / "vfi" / "vfi_weights") and vfi_config is not None
   ckpt_lib.save_config(str(wd), config.to_dict())
   ckpt_lib.save_config(str(wd / "vfi"), vfi_config.to_dict(), root=str(wd))
   run.check_workdir(_demo(tmp_path), str(wd), VFI_BASE)  # the same config passes
   changed = _demo(tmp_path)
-  changed.use_affine = False
-  with pytest.raises(ValueError, match="use_affine: True -> False"):
+  changed.loss.use_affine = False
+  with pytest.raises(ValueError, match="loss.use_affine: True -> False"):
     run.main(changed, str(wd), vfi_base=VFI_BASE)
   assert sorted(os.listdir(wd)) == ["config.json", "vfi"]
   assert os.listdir(wd / "vfi") == ["config.json"]
@@ -97,12 +105,12 @@ def test_a_finished_run_is_left_as_it_is(tmp_path, capsys):
   assert f"trained weights: {wd / 'weights'}" in out
   assert {p: os.stat(wd / p).st_mtime_ns for p in os.listdir(wd)} == before
   longer = _demo(tmp_path)
-  longer.total_steps = 600  # a longer run is not finished
+  longer.optim.total_steps = 600  # a longer run is not finished
   assert run.finished_run(longer, str(wd)) is None
 
 
 def test_a_bad_size_is_one_line_before_anything_runs(tmp_path):
-  out = subprocess.run([sys.executable, "experiments/train.py", "--config.height=90",
+  out = subprocess.run([sys.executable, "experiments/train.py", "--config.data.height=90",
                         f"--workdir={tmp_path / 'w'}"], cwd=ROOT, capture_output=True, text=True,
                        timeout=600, check=False)
   assert out.returncode == 1
@@ -126,15 +134,16 @@ def test_a_folder_store_gets_a_teacher(tmp_path):
   np.savetxt(tmp_path / "videos" / "seq" / "intrinsics.txt", [[20, 0, 20], [0, 24, 12], [0, 0, 1]])
   store = folder.build_folder(tmp_path / "videos", tmp_path / "stores")
   c = folder_config.get_config("scratch")
-  c.height, c.width = 64, 96
-  with pytest.raises(ValueError, match=r"needs --config\.dataset\.store_dir="):
+  c.data.height, c.data.width = 64, 96
+  with pytest.raises(ValueError, match=r"needs --config\.data\.store_dir="):
     run.teacher_config(c, str(tmp_path / "run"), VFI_BASE)
-  c.dataset.store_dir = str(store)
+  c.data.store_dir = str(store)
   _, vfi_config = run.teacher_config(c, str(tmp_path / "run"), VFI_BASE)
-  assert (vfi_config.dataset, vfi_config.data_dir, vfi_config.split) == ("folder", str(store), "train")
-  assert (vfi_config.height, vfi_config.width, vfi_config.crop_height, vfi_config.crop_width) == (
-      64, 96, 48, 64)
-  assert vfi_config.eval_split == ""
+  assert (vfi_config.data.name, vfi_config.data.data_dir,
+          vfi_config.data.train_split) == ("folder", str(store), "train")
+  assert (vfi_config.data.height, vfi_config.data.width, vfi_config.data.crop_height,
+          vfi_config.data.crop_width) == (64, 96, 48, 64)
+  assert vfi_config.data.eval_split == ""
   train, evaluation = vfi_training.open_splits(vfi_config, str(tmp_path / "run" / "vfi"))
   assert len(train) == 2 and evaluation is None
   # No test split: the depth run will end without an evaluation, and says why.

@@ -4,8 +4,8 @@ import importlib
 
 import pytest
 
-from configs import depth, vfi
-from mono_vifi_jax import mono_vifi
+from configs import common, depth, vfi
+from mono_vifi_jax import cli, mono_vifi
 from mono_vifi_jax.models import backbones
 
 # docs/conventions.md §10: (batch, epochs, decay epoch, lr, size, dataset).
@@ -26,12 +26,14 @@ OFFICIAL = {
 def test_official_depth_settings(name):
   c = depth.get_config(name)
   batch, epochs, decay, lr, size, data = OFFICIAL[name]
-  assert (c.batch_size, c.num_epochs, tuple(c.decay_epochs), c.lr) == (batch, epochs, (decay,), lr)
-  assert (c.height, c.width) == size and c.dataset.name == data
-  assert c.vfi_size == "large" and c.eval_vfi_size == "small"
-  assert c.use_affine and c.lamda == 0.2 and c.encoder_double_update
+  assert (c.data.batch_size, c.optim.num_epochs, tuple(c.optim.decay_epochs),
+          c.optim.lr) == (batch, epochs, (decay,), lr)
+  assert (c.data.height, c.data.width) == size and c.data.name == data
+  assert c.teacher.size == "large" and c.teacher.eval_size == "small"
+  assert c.loss.use_affine and c.loss.lamda == 0.2 and c.optim.encoder_double_update
   # The networks build at the setting's size (Lite-Mono: its dilation schedule).
-  nets = mono_vifi.Networks.build(c.backbone, height=c.height, width=c.width, vfi_size=c.vfi_size)
+  nets = mono_vifi.Networks.build(
+      c.model.backbone, height=c.data.height, width=c.data.width, vfi_size=c.teacher.size)
   assert nets.backbone is backbones.get_backbone(name.split("_")[0])
 
 
@@ -44,22 +46,24 @@ def test_depth_config_names():
 @pytest.mark.parametrize("module", ["synthetic_demo", "folder"])
 def test_other_configs_load(module):
   c = importlib.import_module(f"configs.{module}").get_config()
-  assert c.height % 32 == 0 and c.width % 32 == 0 and c.batch_size > 0
+  assert c.data.height % 32 == 0 and c.data.width % 32 == 0 and c.data.batch_size > 0
 
 
 @pytest.mark.parametrize("variant", vfi.VARIANTS)
 def test_vfi_configs_load(variant):
   c = vfi.get_config(variant)
-  assert c.vfi_size in ("large", "small")
+  assert c.model.size in ("large", "small")
 
 
 def test_folder_scratch_is_the_demo_recipe_on_a_folder_store():
   """configs/folder.py:scratch differs from the built-in demo only in its data and name."""
   from configs import folder, synthetic_demo  # pylint: disable=import-outside-toplevel
-  scratch, demo = folder.get_config("scratch").to_dict(), synthetic_demo.get_config().to_dict()
+  flat = lambda c: cli.config_fields(c)
+  scratch, demo = flat(folder.get_config("scratch")), flat(synthetic_demo.get_config())
   differ = {k for k in demo if scratch[k] != demo[k]}
-  assert differ == {"name", "dataset", "num_workers"}, differ
-  assert scratch["dataset"]["name"] == "folder" and scratch["pretrain_vfi"]
-  assert folder.get_config().to_dict()["warmup_monocular_steps"] == 0  # the plain one is official
+  assert differ == {"name", "data.name", "data.num_workers"}, differ
+  assert scratch["data.name"] == "folder" and scratch["teacher.pretrain"]
+  # The plain one is official: one phase, the Mono-ViFI objective at optim.lr.
+  assert folder.get_config().phases.to_dict() == {"main": common.phase("mono_vifi").to_dict()}
   with pytest.raises(ValueError, match="unknown folder config 'scratchy'"):
     folder.get_config("scratchy")

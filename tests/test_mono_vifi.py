@@ -353,6 +353,27 @@ def test_jit_matches_no_jit(eval_no_affine):
   _assert_trees(outputs, e_outputs, 1e-5, "outputs")
 
 
+@pytest.mark.parametrize("virtual_targets,multi_frame", [(False, True), (True, False),
+                                                         (False, False)])
+def test_ablation_options_leave_their_terms_out_of_the_loss(inputs, eval_no_affine,
+                                                            virtual_targets, multi_frame):
+  """``virtual_targets`` / ``multi_frame`` off: the same terms, fewer of them summed."""
+  (_, (_, want, _)), _, _ = eval_no_affine
+  fn = jax.jit(functools.partial(mono_vifi.compute_losses, nets=sf.nets(), use_affine=False,
+                                 train=False, virtual_targets=virtual_targets,
+                                 multi_frame=multi_frame))
+  loss, (_, terms, _) = sf.to_numpy(fn(*inputs))
+  used = mono_vifi.loss_selection(virtual_targets, multi_frame, use_affine=False)
+  assert ("sf_nt" in used) == virtual_targets and ("mf_0" in used) == multi_frame
+  base = sum(np.float64(want[f"base/{n}"]) for n in used if not n.startswith("svdc"))
+  dc = sum(np.float64(want[f"svdc/{n[5:]}"]) for n in used if n.startswith("svdc"))
+  np.testing.assert_allclose(terms["loss_base"], base, rtol=1e-5)
+  np.testing.assert_allclose(terms["loss_dc"], dc, rtol=1e-5, atol=1e-9)
+  np.testing.assert_allclose(loss, base + 0.2 * dc, rtol=1e-5)
+  with pytest.raises(ValueError, match="use_affine needs loss.multi_frame"):
+    mono_vifi.loss_selection(multi_frame=False, use_affine=True)
+
+
 def test_intrinsics_inverse_is_numpy_pinv():
   """compute_losses builds K⁻¹ with jnp's pinv; the dataset's inv_K is numpy's."""
   k3 = sf.batch()["K"]

@@ -19,20 +19,20 @@ WORKER = os.path.join(os.path.dirname(__file__), "resume_worker.py")
 
 def _tiny_config(tmp_data, total_steps):
   c = synthetic_demo.get_config()
-  c.dataset.synthetic_config = "tiny"
-  c.dataset.data_dir = str(tmp_data)
-  c.height, c.width = 32, 64
-  c.batch_size = 2
-  c.total_steps = total_steps
-  c.warmup_monocular_steps = 1  # step 1 on the monocular objective, then Mono-ViFI
-  c.warmup_lr = 3e-4
-  c.lr = 1e-4
-  c.pretrain_vfi = False
-  c.allow_random_vfi = True
+  c.data.synthetic_config = "tiny"
+  c.data.data_dir = str(tmp_data)
+  c.data.height, c.data.width = 32, 64
+  c.data.batch_size = 2
+  c.optim.total_steps = total_steps
+  c.phases.main.start = 1  # step 1 on the monocular objective (phase warmup), then Mono-ViFI
+  c.phases.warmup.lr = 3e-4
+  c.optim.lr = 1e-4
+  c.teacher.pretrain = False
+  c.teacher.allow_random = True
   c.log_every = 1
   c.checkpoint_every = 1
   c.keep_checkpoints = 1  # ~250 MB each (ResNet18s, IFRNet-S, AdamW moments)
-  c.num_workers = 1
+  c.data.num_workers = 1
   return c
 
 
@@ -83,16 +83,16 @@ def test_a_run_killed_between_checkpoints_resumes_bit_for_bit(tmp_path, data_dir
   for name in ("loss", "loss_base", "loss_dc", "base/sf_0", "sadc/pt", "svdc/nt", "grad_norm",
                "learning_rate"):
     assert np.isfinite(rows[-1][name]), name
-  # Steps 1-2 were the warm-up: the real target's terms only, at warmup_lr.
+  # Steps 1-2 were the warm-up: the real target's terms only, at phases.warmup.lr.
   assert "base/sf_0" in rows[0] and "base/mf_0" not in rows[0] and "sadc/0" not in rows[0]
   np.testing.assert_allclose([r["learning_rate"] for r in rows], [3e-4, 3e-4, 1e-4, 1e-4],
                              rtol=1e-6)
   # Step 3 began with the multi-frame model copied from the single-frame one (the
-  # demo's warmup_init_multi_from_single), so single and multi-frame depth agreed.
+  # demo's phases.main.init), so single and multi-frame depth agreed.
   assert max(rows[2][f"svdc/{x}"] for x in ("0", "nt", "pt")) < 1e-9
   assert os.listdir(tmp_path / "b" / "tensorboard")
   with open(tmp_path / "b" / "config.json") as f:
-    assert json.load(f)["height"] == 32
+    assert json.load(f)["data"]["height"] == 32
 
   # The checkpoint as a weights directory (what evaluate.py and predict.py load).
   out = export_weights.export(str(tmp_path / "b"), str(tmp_path / "weights"))
@@ -102,7 +102,8 @@ def test_a_run_killed_between_checkpoints_resumes_bit_for_bit(tmp_path, data_dir
     for name in ("encoder", "depth_mf", "pose"):
       flat = jax.tree_util.tree_flatten_with_path(networks[name]["params"])[0]
       for path, leaf in flat:
-        np.testing.assert_array_equal(leaf, final[f".params['{name}']" + jax.tree_util.keystr(path)])
+        np.testing.assert_array_equal(leaf,
+                                      final[f".params['{name}']" + jax.tree_util.keystr(path)])
   with pytest.raises(FileNotFoundError, match=r"no checkpoint of step 2 \(kept: 4\)"):
     export_weights.export(str(tmp_path / "b"), str(tmp_path / "w1"), step=2)
   with pytest.raises(FileNotFoundError, match="not a training workdir"):
@@ -111,44 +112,51 @@ def test_a_run_killed_between_checkpoints_resumes_bit_for_bit(tmp_path, data_dir
 
 def test_initial_pose_translation_is_applied_and_checked(data_dir):
   c = _tiny_config(data_dir, 1)
-  assert tuple(c.init_pose_translation) == (0.0, 0.0, -0.02)  # the demo's prior
+  assert tuple(c.model.init_pose_translation) == (0.0, 0.0, -0.02)  # the demo's prior
   nets = trainer.build_networks(c)
   variables = trainer.initial_variables(c, nets, jax.random.PRNGKey(0))
   last = variables["pose"]["params"]["net.3"]
   np.testing.assert_array_equal(last["kernel"], 0.0)
   np.testing.assert_allclose(last["bias"].reshape(2, 6), [[0, 0, 0, 0, 0, -2.0]] * 2, rtol=1e-6)
-  c.init_pose_translation = (0.0, -0.02)
-  with pytest.raises(ValueError, match=r"config.init_pose_translation must be empty or \(tx, ty, tz\)"):
+  c.model.init_pose_translation = (0.0, -0.02)
+  with pytest.raises(
+      ValueError, match=r"config.model.init_pose_translation must be empty or \(tx, ty, tz\)"):
     trainer.initial_variables(c, nets, jax.random.PRNGKey(0))
 
 
 def test_resume_refuses_a_different_config(tmp_path):
-  ckpt_lib.save_config(str(tmp_path), {"height": 32, "total_steps": 2})
-  ckpt_lib.save_config(str(tmp_path), {"height": 32, "total_steps": 5})  # may change
-  with pytest.raises(ValueError, match="height: 32 -> 64"):
-    ckpt_lib.save_config(str(tmp_path), {"height": 64, "total_steps": 5})
+  config = lambda h, n, lr=0.0: {"data": {"height": h}, "optim": {"total_steps": n},
+                                 "phases": {"warmup": {"lr": lr, "start": 0}}}
+  ckpt_lib.save_config(str(tmp_path), config(32, 2))
+  ckpt_lib.save_config(str(tmp_path), config(32, 5, lr=1e-3))  # may change
+  with pytest.raises(ValueError, match=r"data\.height: 32 -> 64"):
+    ckpt_lib.save_config(str(tmp_path), config(64, 5, lr=1e-3))
+  with pytest.raises(ValueError, match=r"phases\.warmup\.start: 0 -> 3"):
+    ckpt_lib.save_config(str(tmp_path), {**config(32, 5, lr=1e-3),
+                                         "phases": {"warmup": {"lr": 1e-3, "start": 3}}})
   with open(tmp_path / "config.json") as f:
-    assert json.load(f) == {"height": 32, "total_steps": 5}  # the refused config wrote nothing
+    assert json.load(f) == config(32, 5, lr=1e-3)  # the refused configs wrote nothing
 
 
 def test_resume_overrides_are_recorded_and_paths_are_relative(tmp_path):
   """lr and seed may change on resume (the NaN stop's advice), each change recorded;
   paths inside the workdir are stored relative to it, so a moved workdir resumes."""
   wd = tmp_path / "run"
-  config = {"lr": 1e-4, "seed": 1, "vfi_weights": str(wd / "vfi" / "vfi_weights"),
-            "init_weights": "/elsewhere/weights"}
-  ckpt_lib.save_config(str(wd), config)
+  def config(root, lr=1e-4, seed=1):
+    return {"optim": {"lr": lr}, "seed": seed,
+            "teacher": {"weights": str(root / "vfi" / "vfi_weights")},
+            "model": {"init_weights": "/elsewhere/weights"}}
+  ckpt_lib.save_config(str(wd), config(wd))
   with open(wd / "config.json") as f:
     saved = json.load(f)
-  assert saved["vfi_weights"] == os.path.join("vfi", "vfi_weights")
-  assert saved["init_weights"] == "/elsewhere/weights"  # outside the workdir: kept absolute
-  ckpt_lib.save_config(str(wd), dict(config, lr=1e-5, seed=2), step=40)
+  assert saved["teacher"]["weights"] == os.path.join("vfi", "vfi_weights")
+  assert saved["model"]["init_weights"] == "/elsewhere/weights"  # outside: kept absolute
+  ckpt_lib.save_config(str(wd), config(wd, lr=1e-5, seed=2), step=40)
   history = metric_writer.read_jsonl(str(wd / ckpt_lib.HISTORY_FILE))
-  assert history == [{"step": 40, "changes": {"lr": [1e-4, 1e-5], "seed": [1, 2]}}]
+  assert history == [{"step": 40, "changes": {"optim.lr": [1e-4, 1e-5], "seed": [1, 2]}}]
   moved = tmp_path / "moved"
   os.rename(wd, moved)
-  assert ckpt_lib.config_changes(str(moved), dict(config, lr=1e-5, seed=2,
-                                                   vfi_weights=str(moved / "vfi" / "vfi_weights"))) == {}
+  assert ckpt_lib.config_changes(str(moved), config(moved, lr=1e-5, seed=2)) == {}
 
 
 def test_metrics_of_re_run_steps_are_cut_on_resume(tmp_path):

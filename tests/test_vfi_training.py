@@ -72,7 +72,10 @@ def test_clip_matches_torch(rng):
 def test_adamw_clip_cosine_updates_match_torch(rng):
   """Six updates of AdamW + clip_grad_norm_(5) + per-iteration cosine, as train_vfi.py."""
   total = 6
-  init = {"w": rng.normal(size=(4, 3)).astype(np.float32), "b": rng.normal(size=(3,)).astype(np.float32)}
+  init = {
+      "w": rng.normal(size=(4, 3)).astype(np.float32),
+      "b": rng.normal(size=(3,)).astype(np.float32)
+  }
   t_params = [torch.nn.Parameter(torch.from_numpy(init["w"].copy())),
               torch.nn.Parameter(torch.from_numpy(init["b"].copy()))]
   opt = torch.optim.AdamW(t_params, lr=1e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-2)
@@ -102,7 +105,9 @@ def test_adamw_clip_cosine_updates_match_torch(rng):
 
 def fake_split(rng, n_frames=8, h=30, w=50):
   """An in-memory FrameSplit: random frames, consecutive triplets."""
-  frames = [{"image": rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)} for _ in range(n_frames)]
+  frames = [{
+      "image": rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+  } for _ in range(n_frames)]
   triplets = np.array([(i - 1, i, i + 1) for i in range(1, n_frames - 1)], np.int64)
   return pipeline.FrameSplit(source=frames, triplets=triplets, name="fake")
 
@@ -198,29 +203,32 @@ def tiny_root(tmp_path_factory):
 
 def tiny_config(root):
   c = load_config("synthetic")
-  c.data_dir = root
-  c.synthetic_config = "tiny"
-  c.height, c.width = 48, 160
-  c.crop_height, c.crop_width = 32, 64  # IFRNet internal 32×32
-  c.batch_size = 2
-  c.total_steps = 4
-  c.lr, c.eta_min = 1e-3, 1e-4
+  c.data.data_dir = root
+  c.data.synthetic_config = "tiny"
+  c.data.height, c.data.width = 48, 160
+  c.data.crop_height, c.data.crop_width = 32, 64  # IFRNet internal 32×32
+  c.data.batch_size = 2
+  c.optim.total_steps = 4
+  c.optim.lr, c.optim.eta_min = 1e-3, 1e-4
   c.log_every = 1
   c.checkpoint_every = 2
-  c.eval_batch_size = 2
-  c.num_workers = 1
+  c.data.eval_batch_size = 2
+  c.data.num_workers = 1
   return c
 
 
 def test_train_steps_reduce_the_loss(tiny_root):
   c = tiny_config(tiny_root)
   split = pipeline.open_split(synthetic_tfds.prepare(tiny_root, "tiny").data_dir, "train")
-  data = vt.VFIInput(vt.TripletReader(split, c.height, c.width), crop=(c.crop_height, c.crop_width),
-                     global_batch_size=c.batch_size, seed=c.seed)
+  data = vt.VFIInput(
+      vt.TripletReader(split, c.data.height, c.data.width),
+      crop=(c.data.crop_height, c.data.crop_width),
+      global_batch_size=c.data.batch_size,
+      seed=c.seed)
   mesh = vt.make_mesh()
-  step_fn, tx, _ = vt.jit_train_step(vt.step_key(c, c.total_steps, mesh))
+  step_fn, tx, _ = vt.jit_train_step(vt.step_key(c, c.optim.total_steps, mesh))
   replicated, sharded = vt.shardings(mesh)
-  state = jax.device_put(vt.create_train_state(vt.init_params(c.vfi_size, 0), tx, 0), replicated)
+  state = jax.device_put(vt.create_train_state(vt.init_params(c.model.size, 0), tx, 0), replicated)
   batch = {k: jax.device_put(v, sharded) for k, v in data.batch(0).items() if k != "index"}
   losses = []
   for _ in range(6):
@@ -230,7 +238,8 @@ def test_train_steps_reduce_the_loss(tiny_root):
   assert losses[-1] < 0.95 * losses[0], losses
   assert step_fn._cache_size() == 1  # placed like the outputs: no retrace
   assert int(state.step) == 6 and int(state.opt_state[0].count) == 6
-  assert float(metrics["learning_rate"]) == pytest.approx(float(vt.cosine_schedule(1e-3, 1e-4, 4)(5)))
+  assert float(metrics["learning_rate"]) == pytest.approx(
+      float(vt.cosine_schedule(1e-3, 1e-4, 4)(5)))
 
 
 def test_train_vfi_resumes_exactly_and_writes_weights(tiny_root, tmp_path):
@@ -255,7 +264,8 @@ def test_train_vfi_resumes_exactly_and_writes_weights(tiny_root, tmp_path):
   assert (meta["vfi_size"], meta["height"], meta["width"]) == ("small", 48, 160)
   with open(tmp_path / "full" / vt.EVAL_FILE) as f:
     ev = json.load(f)
-  assert ev["num_samples"] == 2 and np.isfinite(ev["psnr"]) and np.isfinite(ev["psnr_average_baseline"])
+  assert ev["num_samples"] == 2 and np.isfinite(ev["psnr"]) and np.isfinite(
+      ev["psnr_average_baseline"])
   assert ev == full["eval"] and rest["eval"]["psnr"] == ev["psnr"]
   rows = metric_writer.read_jsonl(tmp_path / "split" / "metrics.jsonl")
   assert [r["step"] for r in rows if "train/loss" in r] == [1, 2, 3, 4]
@@ -264,10 +274,11 @@ def test_train_vfi_resumes_exactly_and_writes_weights(tiny_root, tmp_path):
   files = sorted(os.path.join(d, f) for d, _, fs in os.walk(tmp_path / "full") for f in fs)
   stamps = {f: os.stat(f).st_mtime_ns for f in files}
   again = vt.train_vfi(c, str(tmp_path / "full"))
-  assert again["state"] is None and again["eval"] == ev and again["weights_dir"] == full["weights_dir"]
+  assert again["state"] is None and again["eval"] == ev and again["weights_dir"] == full[
+      "weights_dir"]
   assert {f: os.stat(f).st_mtime_ns for f in files} == stamps
   longer = tiny_config(tiny_root)
-  longer.total_steps = 6  # a longer run is not finished
+  longer.optim.total_steps = 6  # a longer run is not finished
   assert vt.finished_run(str(tmp_path / "full"), longer) is None
 
 
@@ -300,15 +311,15 @@ def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(
 ])
 def test_official_configs_and_their_step_shapes(variant, size, hw, crop, dataset):
   c = load_config(variant)
-  assert (c.vfi_size, (c.height, c.width), (c.crop_height, c.crop_width), c.dataset) == (size, hw, crop,
-                                                                                      dataset)
-  assert (c.batch_size, c.num_epochs, c.lr, c.eta_min, c.weight_decay, c.clip_grad) == (
-      16, 150, 1e-4, 1e-5, 1e-2, 5.0)
+  assert (c.model.size, (c.data.height, c.data.width), (c.data.crop_height, c.data.crop_width),
+          c.data.name) == (size, hw, crop, dataset)
+  assert (c.data.batch_size, c.optim.num_epochs, c.optim.lr, c.optim.eta_min, c.optim.weight_decay,
+          c.optim.clip_norm) == (16, 150, 1e-4, 1e-5, 1e-2, 5.0)
   if variant in ("L_KITTI", "S_CS"):  # trace (no compile) one step at the official shapes
     mesh = vt.make_mesh()
     step_fn, tx, _ = vt.jit_train_step(vt.step_key(c, 1000, mesh))
     state = jax.eval_shape(lambda: vt.create_train_state(vt.init_params(size, 0), tx, 0))
-    batch = {k: jax.ShapeDtypeStruct((c.batch_size,) + crop + (3,), jnp.float32)
+    batch = {k: jax.ShapeDtypeStruct((c.data.batch_size,) + crop + (3,), jnp.float32)
              for k in ("img0", "imgt", "img1")}
     new_state, metrics = jax.eval_shape(step_fn, state, batch)
     assert metrics["loss"].shape == () and new_state.step.dtype == jnp.int32

@@ -84,7 +84,7 @@ def constant_motion_params(params: Mapping[str, Any], translation: Sequence[floa
   The last conv (``net.3``) gets a zero kernel and the bias that makes every
   predicted transform "no rotation, ``translation``"; the other layers are kept.
   Not in the official code (its decoder starts from PyTorch's default init):
-  ``config.init_pose_translation`` uses it to start a from-scratch run from a
+  ``config.model.init_pose_translation`` uses it to start a from-scratch run from a
   motion prior, e.g. a camera driving forward (README, "The built-in demo").
 
   Args:
