@@ -7,6 +7,14 @@
 * ``predictor``: ``Predictor`` builds single- and multi-frame predict
   functions from converted or trained weights (imported lazily: it pulls in
   JAX and the networks).
+* ``sources``: the evaluation samples (synthetic world rendered or from its
+  TFDS build, frame stores), their keys, shapes and units.
+* ``evaluators``: one ``Evaluator`` per benchmark (registry ``EVALUATORS``),
+  each with its default split, protocol and source; ``evaluate(predictor or
+  variables)`` → ``{"<table>/<model>": MetricAccumulator}``, callable again and
+  again; ``parse_spec`` / ``build_evaluators`` for ``"kitti_eigen=DIR,synthetic"``.
+* ``metric_scale``, ``streaming``, ``inputs``: metric depth from the camera
+  height, frame-by-frame video prediction, image/video/intrinsics readers.
 """
 
 from mono_vifi_jax.evaluation import metrics, protocols
