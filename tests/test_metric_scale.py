@@ -15,7 +15,7 @@ from PIL import Image
 
 import experiment_scripts
 from mono_vifi_jax.data import synthetic
-from mono_vifi_jax.evaluation import metric_scale, protocols
+from mono_vifi_jax.evaluation import evaluators, metric_scale, protocols
 
 H, W = 64, 192
 CAMERA_HEIGHT = synthetic.SceneConfig().camera_height  # 1.65 m
@@ -210,8 +210,8 @@ def test_evaluate_with_camera_height(sequence, monkeypatch, tmp_path, capsys):
   for e in entries:
     i = int(e["name"].split("_")[1])
     disp = table[seq["image"][i].tobytes()]
-    fit, ref = evaluate_script.metric_result(protocols.eval_folder, disp, seq["depth"][i], K,
-                                             CAMERA_HEIGHT)
+    fit, ref = evaluators.metric_result(protocols.eval_folder, disp, seq["depth"][i], K,
+                                        CAMERA_HEIGHT)
     assert e["fit_scale"] == pytest.approx(fit.scale) and e["fit_ok"]
     assert e["abs_rel"] == pytest.approx(ref["abs_rel"])
     assert e["median_ratio"] == pytest.approx(1 / DEPTH_FACTOR, rel=1e-3)

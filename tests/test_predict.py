@@ -1,4 +1,4 @@
-"""Predictor, experiments/predict.py and experiments/evaluate.py end to end on random weights.
+"""Predictor, the evaluators, experiments/predict.py and evaluate.py end to end on random weights.
 
 Network size 64×192 and batch 2 everywhere, so each predict function compiles
 once for the whole file (with XLA's optimisations off: compile time dominates).
@@ -20,7 +20,7 @@ from mono_vifi_jax.data import kitti
 from mono_vifi_jax.data import synthetic
 from mono_vifi_jax.data.errors import DataError
 from mono_vifi_jax.evaluation import predictor as predictor_lib
-from mono_vifi_jax.evaluation import protocols, streaming
+from mono_vifi_jax.evaluation import evaluators, protocols, sources, streaming
 from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
 from mono_vifi_jax.mono_vifi import EMBT, Networks
 
@@ -348,13 +348,8 @@ def test_predict_script_bad_inputs(tmp_path, weights_dir, capsys):
 
 
 # ----------------------------------------------------------------------------
-# experiments/evaluate.py
+# experiments/evaluate.py and the evaluators
 # ----------------------------------------------------------------------------
-
-def test_sequence_triplets_use_the_centre_at_the_ends():
-  assert evaluate_script.sequence_triplets(4) == [(0, 0, 0), (0, 1, 2), (1, 2, 3), (3, 3, 3)]
-  assert evaluate_script.sequence_triplets(1) == [(0, 0, 0)]
-
 
 def test_evaluate_synthetic(tmp_path, weights_dir, predictor):
   out = tmp_path / "eval"
@@ -376,7 +371,7 @@ def test_evaluate_synthetic(tmp_path, weights_dir, predictor):
 
   # The same numbers from the pieces: render, predict (ends: centre as both), score.
   seq = synthetic.render_sequence(1_000_000, 3, H, W)
-  trip = np.stack([seq["image"][list(t)] for t in evaluate_script.sequence_triplets(3)])
+  trip = np.stack([seq["image"][list(t)] for t in sources.sequence_triplets(3)])
   disp = predictor.predict(trip)
   for key, model in (("disp", "single"), ("disp_mf", "multi")):
     for i in range(3):
@@ -410,9 +405,9 @@ def _kitti_store(tmp_path, rng, gt_count=3):
 def test_evaluate_kitti_store(tmp_path, weights_dir, predictor, rng):
   store, gts = _kitti_store(tmp_path, rng)
   out = tmp_path / "eval"
-  summary = evaluate_script.main(["--weights", str(weights_dir), "--dataset", "kitti_eigen",
-                                  "kitti_benchmark", "--data_dir", f"kitti_eigen={store}",
-                                  f"kitti_benchmark={store}", "--split",
+  summary = evaluate_script.main(["--weights", str(weights_dir), "--dataset",
+                                  "kitti_eigen,kitti_benchmark", "--data_dir",
+                                  f"kitti_eigen={store},kitti_benchmark={store}", "--split",
                                   "kitti_benchmark=eigen", "--batch_size", str(BATCH),
                                   "--output", str(out)])
   eigen = summary["results"]["kitti_eigen"]["single"]
@@ -435,6 +430,15 @@ def test_evaluate_kitti_store(tmp_path, weights_dir, predictor, rng):
                           "--data_dir", str(tmp_path)])
   with pytest.raises(SystemExit, match="--data_dir is needed for"):
     evaluate_script.main(["--weights", str(weights_dir), "--dataset", "cityscapes"])
+
+  # The library's evaluator, given the variables (as training will) and called twice:
+  # the script's numbers each time.
+  ev = evaluators.make_evaluator("kitti_eigen", str(store), height=H, width=W, batch_size=BATCH)
+  for _ in range(2):
+    res = ev.evaluate(_random_variables(), metadata={"backbone": "resnet18"}, progress=False)
+    assert list(res) == ["kitti_eigen/single", "kitti_eigen/multi"]
+    assert res["kitti_eigen/single"].to_json()["per_image"] == entries
+    assert res["kitti_eigen/multi"].means() == summary["results"]["kitti_eigen"]["multi"]["metrics"]
 
 
 # ----------------------------------------------------------------------------
@@ -505,25 +509,3 @@ def test_plot_curves_and_ply(tmp_path):
   # Pixel (row 1, column 0) at depth 4: x = (0 − 1)·4/2, y = (1 − 0.5)·4/2.
   np.testing.assert_allclose([cloud["x"][2], cloud["y"][2], cloud["z"][2]], [-2.0, 1.0, 4.0])
   assert set(cloud["red"]) == {128}
-
-
-def test_a_store_is_scored_on_its_test_split_by_default(tmp_path):
-  from PIL import Image  # pylint: disable=import-outside-toplevel
-  from mono_vifi_jax.data import folder  # pylint: disable=import-outside-toplevel
-  from mono_vifi_jax.data.errors import DataError  # pylint: disable=import-outside-toplevel
-  rng = np.random.default_rng(0)
-  for seq in ("a", "b", "c"):
-    (tmp_path / "videos" / seq / "image").mkdir(parents=True)
-    for i in range(3):
-      Image.fromarray(rng.integers(0, 256, (16, 24, 3), dtype=np.uint8)).save(
-          tmp_path / "videos" / seq / "image" / f"{i}.png")
-    np.savetxt(tmp_path / "videos" / seq / "intrinsics.txt", [[20, 0, 12], [0, 20, 8], [0, 0, 1]])
-  two = folder.build_folder(tmp_path / "videos", tmp_path / "two",
-                            splits={"train": ["a", "b"], "test": ["c"]})
-  assert evaluate_script._default_split(two) == "test"  # pylint: disable=protected-access
-  one = folder.build_folder(tmp_path / "videos", tmp_path / "one")
-  assert evaluate_script._default_split(one) == "train"  # pylint: disable=protected-access
-  other = folder.build_folder(tmp_path / "videos", tmp_path / "other",
-                              splits={"train": ["a"], "val": ["b"]})
-  with pytest.raises(DataError, match="none is 'test'"):
-    evaluate_script._default_split(other)  # pylint: disable=protected-access
