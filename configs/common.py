@@ -77,6 +77,10 @@ FIELD_HELP = {
     "evals.every_epochs": "epochs between evaluations on the test split; may change on resume",
     "evals.every_steps": "steps between evaluations (0: off); may change on resume",
     "evals.num_vis": "test pictures drawn at the end; may change on resume",
+    "evals.benchmarks": "benchmarks scored at each evaluation besides the test split, as "
+                        "NAME[=STORE],... of kitti_eigen, kitti_benchmark, cityscapes, make3d, "
+                        "folder, synthetic (mono_vifi_jax/evaluation/evaluators.py); may change "
+                        "on resume",
 }
 
 
@@ -159,6 +163,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.evals.every_epochs = 1
   c.evals.every_steps = 0
   c.evals.num_vis = 4
+  c.evals.benchmarks = ""
   return c
 
 

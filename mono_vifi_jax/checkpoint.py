@@ -71,7 +71,7 @@ class Checkpointer:
 # step)), which is what the advice of a NaN stop asks for. Every change is
 # appended to ``<workdir>/config_history.jsonl``.
 RESUME_OVERRIDES = ("optim.total_steps", "optim.num_epochs", "log_every", "checkpoint_every",
-                    "evals.every_epochs", "evals.every_steps", "evals.num_vis",
+                    "evals.every_epochs", "evals.every_steps", "evals.num_vis", "evals.benchmarks",
                     "data.num_workers", "keep_checkpoints", "optim.lr", "phases.*.lr", "seed")
 HISTORY_FILE = "config_history.jsonl"
 

@@ -5,7 +5,10 @@
 2. ``trainer.train_and_evaluate`` (resumable), evaluating at epoch ends.
 3. The trained weights as a ``pretrained_io`` directory ``<workdir>/weights``
    (what ``experiments/evaluate.py`` and ``predict.py`` load).
-4. On a test split with ground truth: single- and multi-frame metrics next to
+4. The benchmarks of ``config.evals.benchmarks`` (any of ``evaluation.evaluators``,
+   e.g. ``kitti_eigen=STORE``), scored at every evaluation and at the end
+   (``<workdir>/benchmarks.json``).
+5. On a test split with ground truth: single- and multi-frame metrics next to
    two baselines (the untrained network, and a constant depth after median
    scaling), printed and written to ``<workdir>/results.json``; depth and
    Abs-Rel error pictures and the loss curves in ``<workdir>/pictures``.
@@ -23,6 +26,7 @@ import numpy as np
 from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import metric_writer, pretrained_io, trainer, visualize
 from mono_vifi_jax.data import pipeline as data_pipeline
+from mono_vifi_jax.evaluation import evaluators as evaluators_lib
 from mono_vifi_jax.evaluation import metrics as metrics_lib
 from mono_vifi_jax.evaluation import predictor as predictor_lib
 from mono_vifi_jax.evaluation import protocols
@@ -33,6 +37,7 @@ PICTURES_DIR = "pictures"
 
 VFI_DIR = "vfi"
 RESULTS_FILE = "results.json"
+BENCHMARKS_FILE = "benchmarks.json"  # the config.evals.benchmarks tables at the end
 
 
 def teacher_config(config: ml_collections.ConfigDict, workdir: str,
@@ -207,6 +212,24 @@ def test_set_evaluator(config, workdir: str) -> Optional[TestSetEvaluator]:
   return TestSetEvaluator(config, workdir)
 
 
+def benchmark_evaluators(config) -> Dict[str, Any]:
+  """The benchmarks of ``config.evals.benchmarks`` (``evaluators.parse_spec``), opened and
+  checked before training starts; ``{}`` when it is empty."""
+  if not config.evals.benchmarks:
+    return {}
+  return evaluators_lib.build_evaluators(config.evals.benchmarks, config.data.height,
+                                         config.data.width)
+
+
+def evaluate_benchmarks(benchmarks, variables, config) -> Dict[str, float]:
+  """``{"<benchmark table>/<model>/<metric>": mean}`` of every benchmark (a log's scalars)."""
+  if not benchmarks:
+    return {}
+  return evaluators_lib.flat_means(evaluators_lib.evaluate_all(
+      benchmarks, variables, vfi_size=config.teacher.eval_size,
+      metadata={"backbone": config.model.backbone}, progress=False))
+
+
 def eval_variables(variables: Mapping[str, Any], config, train_vfi=None) -> Dict[str, Any]:
   """The networks evaluation needs, with the evaluation teacher.
 
@@ -290,17 +313,31 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
     return done
   config = ensure_teacher(config, workdir, vfi_base)
   evaluator = test_set_evaluator(config, workdir)
+  benchmarks = benchmark_evaluators(config)
 
   def evaluate_fn(state, nets, step):
     del nets, step
-    res = evaluator.evaluate(eval_variables(variables_from_state(state), config, state.vfi))
-    return {f"{m}/{k}": v for m, acc in res.items() for k, v in acc.means().items()}
+    variables = eval_variables(variables_from_state(state), config, state.vfi)
+    out = {}
+    if evaluator is not None:
+      res = evaluator.evaluate(variables)
+      out.update({f"{m}/{k}": v for m, acc in res.items() for k, v in acc.means().items()})
+    out.update(evaluate_benchmarks(benchmarks, variables, config))
+    return out
 
-  state, _ = trainer.train_and_evaluate(config, workdir,
-                                        evaluate_fn=evaluate_fn if evaluator else None)
+  state, _ = trainer.train_and_evaluate(
+      config, workdir, evaluate_fn=evaluate_fn if evaluator or benchmarks else None)
   trained = variables_from_state(state, vfi=state.vfi)
   weights = export_weights(workdir, trained, config)
   print(f"trained weights: {weights}", flush=True)
+  if benchmarks and jax.process_index() == 0:
+    res = evaluators_lib.evaluate_all(
+        benchmarks, eval_variables(variables_from_state(state), config, state.vfi),
+        vfi_size=config.teacher.eval_size, metadata={"backbone": config.model.backbone},
+        progress=False)
+    metrics_lib.dump_json(evaluators_lib.summarize(res), os.path.join(workdir, BENCHMARKS_FILE))
+    for key, acc in res.items():
+      print(f"{key}: " + ", ".join(f"{k} {v:.3f}" for k, v in acc.means().items()), flush=True)
   if evaluator is None:
     return {}
 

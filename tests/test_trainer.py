@@ -12,7 +12,7 @@ import pytest
 
 from configs import synthetic_demo
 from mono_vifi_jax import checkpoint as ckpt_lib
-from mono_vifi_jax import export_weights, metric_writer, pretrained_io, trainer
+from mono_vifi_jax import export_weights, metric_writer, pretrained_io, run, trainer
 
 WORKER = os.path.join(os.path.dirname(__file__), "resume_worker.py")
 
@@ -122,6 +122,25 @@ def test_initial_pose_translation_is_applied_and_checked(data_dir):
   with pytest.raises(
       ValueError, match=r"config.model.init_pose_translation must be empty or \(tx, ty, tz\)"):
     trainer.initial_variables(c, nets, jax.random.PRNGKey(0))
+
+
+def test_benchmarks_of_the_config_are_scored_for_the_training_log(data_dir):
+  """config.evals.benchmarks: evaluators opened before training, scored into log scalars."""
+  c = _tiny_config(data_dir, 1)
+  trainer.open_dataset(c, str(data_dir), "test")  # builds the tiny world (once)
+  c.evals.benchmarks = f"synthetic={data_dir}"
+  benchmarks = run.benchmark_evaluators(c)
+  assert list(benchmarks) == ["synthetic"]
+  nets = trainer.build_networks(c)
+  variables = trainer.initial_variables(c, nets, jax.random.PRNGKey(0))
+  logged = run.evaluate_benchmarks(benchmarks, run.eval_variables(
+      {k: v for k, v in variables.items() if k != "vfi"}, c, variables["vfi"]), c)
+  for model in ("single", "multi"):
+    assert 0 < logged[f"synthetic/{model}/abs_rel"] < 10, logged
+  assert "synthetic/dynamic/single/abs_rel" in logged
+  c.evals.benchmarks = "kitti_eigen"
+  with pytest.raises(ValueError, match="kitti_eigen"):
+    run.benchmark_evaluators(c)
 
 
 def test_resume_refuses_a_different_config(tmp_path):
