@@ -1,6 +1,16 @@
-"""What the entry points in ``experiments/`` share: config overrides checked before
-anything runs, ``--print_config``, and one-line errors for bad input.
+"""What the entry points in ``experiments/`` share: absl flags parsed from an argv list,
+``--help``, config overrides checked before anything runs, ``--print_config``, and
+one-line errors for bad input.
 
+* ``parse_flags(define, argv, usage)``: defines a script's flags on a fresh
+  ``flags.FlagValues`` (so a script module can be loaded, and its ``main`` run,
+  any number of times in one process) and parses ``argv`` into them; returns a
+  namespace of the values. ``-h``/``--help`` prints ``usage`` and every flag,
+  then exits 0; a bad command line is a ``UsageError``.
+* ``define_config_file(...)``: ``config_flags.DEFINE_config_file`` for
+  ``parse_flags``, its ``--config.<field>`` overrides checked first.
+* ``run(main)``: a script's ``__main__`` entry: ``main(sys.argv[1:])`` with
+  one-line errors, exiting with ``main``'s status.
 * ``check_overrides(config, argv)``: every ``--config.<field>`` on the command
   line names a real field; a misspelled one is one line naming it and the
   closest real names (``UsageError``).
@@ -14,10 +24,14 @@ anything runs, ``--print_config``, and one-line errors for bad input.
 import difflib
 import importlib.util
 import os
+import re
 import sys
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+import types
+from typing import Any, Callable, Dict, List, Mapping, NoReturn, Optional, Sequence
 
+from absl import flags
 import ml_collections
+from ml_collections import config_flags
 
 # The errors of bad input: raised with a message that names the file or value at fault.
 INPUT_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, FloatingPointError)
@@ -72,7 +86,8 @@ def closest_fields(name: str, fields: Sequence[str], n: int = 3) -> List[str]:
 
 
 def check_overrides(config: ml_collections.ConfigDict, argv: Sequence[str],
-                    flag: str = "config") -> None:
+                    flag: str = "config",
+                    hint: str = "--print_config lists every field with its meaning") -> None:
   """Raises ``UsageError`` for the first ``--<flag>.<field>`` whose field ``config`` lacks."""
   fields = config_fields(config)
   groups = {name.rsplit(".", 1)[0] for name in fields if "." in name}
@@ -81,7 +96,7 @@ def check_overrides(config: ml_collections.ConfigDict, argv: Sequence[str],
       continue
     close = ", ".join(f"--{flag}.{c}" for c in closest_fields(name, list(fields)))
     raise UsageError(f"--{flag}.{name}: the config has no field {name!r}; the closest are "
-                     f"{close} (--print_config lists every field with its meaning)")
+                     f"{close} ({hint})")
 
 
 def describe_config(config: ml_collections.ConfigDict,
@@ -128,3 +143,94 @@ def main_with_clean_errors(fn: Callable[[], Any]) -> Any:
       raise
     print(f"error: {e}", file=sys.stderr, flush=True)
     sys.exit(1)
+
+
+# The arguments that print a script's help (absl's spellings, and argparse's -h).
+HELP_ARGS = ("-h", "-help", "--help", "--helpshort", "--helpfull", "-?")
+
+
+def help_text(flag_values: flags.FlagValues, usage: str = "") -> str:
+  """``usage`` (a script's docstring), then every flag of ``flag_values`` with its help."""
+  listing = flag_values.get_help(prefix="  ", include_special_flags=False)
+  return f"{usage.strip()}\n\nflags:\n{listing}\n".lstrip()
+
+
+def parse_flags(define: Callable[[flags.FlagValues], Any], argv: Optional[Sequence[str]] = None,
+                usage: str = "", positional: Sequence[str] = ()) -> types.SimpleNamespace:
+  """Defines a script's flags on a fresh ``flags.FlagValues`` and parses ``argv`` into them.
+
+  Non-boolean flags take ``--name=value`` or ``--name value``; boolean ones
+  ``--name``/``--noname``. Positional arguments may come anywhere (absl's GNU
+  style); everything after ``--`` is positional.
+
+  Args:
+    define: called with the fresh ``FlagValues``; defines the script's flags on
+      it (``flags.DEFINE_*(..., flag_values=fv)``,
+      ``config_flags.DEFINE_config_file(..., flag_values=fv)``,
+      ``flags.mark_flag_as_required(..., flag_values=fv)``).
+    argv: the arguments after the program name; ``None``: ``sys.argv[1:]``.
+    usage: what ``--help`` prints above the flags (the script's docstring).
+    positional: the names of the positional arguments the script requires, in order.
+
+  Returns:
+    A namespace with every flag's value (``ns.<flag>``) and each positional
+    argument (``ns.<name>``).
+
+  Raises:
+    SystemExit: status 0, after printing the help, when ``argv`` holds one of
+      ``HELP_ARGS`` (before ``--``).
+    UsageError: an unknown flag, a bad or missing value, a missing required
+      flag, or the wrong number of positional arguments.
+  """
+  argv = list(sys.argv[1:] if argv is None else argv)
+  flag_args = argv[:argv.index("--")] if "--" in argv else argv
+  flag_values = flags.FlagValues()
+  saved = sys.argv
+  # config_flags reads its --<name>.<field> overrides from sys.argv when it defines the flag.
+  sys.argv = [saved[0] if saved else "", *argv]
+  try:
+    define(flag_values)
+    if any(arg in HELP_ARGS for arg in flag_args):
+      print(help_text(flag_values, usage), end="", flush=True)
+      raise SystemExit(0)
+    rest = flag_values(sys.argv)[1:]
+  except flags.UnrecognizedFlagError as e:
+    close = difflib.get_close_matches(e.flagname, list(flag_values), n=3)
+    hint = f"; did you mean {', '.join('--' + c for c in close)}?" if close else ""
+    raise UsageError(f"unknown flag --{e.flagname}{hint} (--help lists the flags)") from None
+  except flags.Error as e:
+    missing = re.search(r"Flag --(\w+) must have a value other than None", str(e))
+    what = f"--{missing.group(1)} is required" if missing else str(e)
+    raise UsageError(f"{what} (--help lists the flags)") from None
+  finally:
+    sys.argv = saved
+  if len(rest) != len(positional):
+    want = " ".join(f"<{name}>" for name in positional) or "no positional arguments"
+    raise UsageError(f"expected {want}, got {rest or 'none'} (--help lists the flags)")
+  return types.SimpleNamespace(**flag_values.flag_values_dict(), **dict(zip(positional, rest)))
+
+
+def define_config_file(name: str, default: Optional[str], help_string: str,
+                       flag_values: flags.FlagValues, **kwargs) -> flags.FlagHolder:
+  """``config_flags.DEFINE_config_file`` whose ``--<name>.<field>`` overrides are checked first.
+
+  For ``parse_flags``'s ``define``: ``config_flags`` reads the overrides from
+  ``sys.argv`` as it defines the flag (``parse_flags`` sets it to the parsed
+  ``argv``), and a misspelled field is a ``UsageError`` naming the closest ones
+  (``check_overrides``), as is a missing config file, instead of a traceback.
+  """
+  argv = sys.argv[1:]
+  spec = config_file_arg(argv, default, name)
+  if spec:  # a missing file, and a misspelled field, named before config_flags defers them
+    check_overrides(load_config_file(spec), argv, name,
+                    hint=f"{spec.partition(':')[0]} defines the fields")
+  return config_flags.DEFINE_config_file(name, default, help_string, flag_values=flag_values,
+                                         **kwargs)
+
+
+def run(main: Callable[[Optional[Sequence[str]]], Any],
+        argv: Optional[Sequence[str]] = None) -> NoReturn:
+  """A script's ``__main__`` entry: ``main(argv)`` (``None``: ``sys.argv[1:]``) with
+  ``main_with_clean_errors``; exits with ``main``'s status when it returns an int, else 0."""
+  status = main_with_clean_errors(lambda: main(argv))
+  sys.exit(status if isinstance(status, int) else 0)
