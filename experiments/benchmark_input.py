@@ -16,17 +16,17 @@ affine views). docs/scaling.md turns the per-core rate into the cores a host
 needs to feed N devices.
 """
 
-import argparse
 import json
 import os
 import pathlib
 import tempfile
 import time
 
+from absl import flags
 import numpy as np
 from PIL import Image
 
-from mono_vifi_jax.data import kitti, pipeline
+from mono_vifi_jax import cli
 
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
 
@@ -51,17 +51,22 @@ def write_raw(root: pathlib.Path, frames: int, height: int, width: int) -> pathl
   return split
 
 
-def main():
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--frames", type=int, default=34, help="native frames to write")
-  parser.add_argument("--native", type=str, default="375x1242", help="native HxW")
-  parser.add_argument("--height", type=int, default=192)
-  parser.add_argument("--width", type=int, default=640)
-  parser.add_argument("--batch", type=int, default=8)
-  parser.add_argument("--steps", type=int, default=8, help="timed batches per setting")
-  parser.add_argument("--workers", type=str, default=f"1,{os.cpu_count()}")
-  parser.add_argument("--output", default="", help="directory for the JSON and the plot")
-  args = parser.parse_args()
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_integer("frames", 34, "native frames to write", flag_values=fv)
+  flags.DEFINE_string("native", "375x1242", "native HxW", flag_values=fv)
+  flags.DEFINE_integer("height", 192, "network input height", flag_values=fv)
+  flags.DEFINE_integer("width", 640, "network input width", flag_values=fv)
+  flags.DEFINE_integer("batch", 8, "batch size", flag_values=fv)
+  flags.DEFINE_integer("steps", 8, "timed batches per setting", flag_values=fv)
+  flags.DEFINE_string("workers", f"1,{os.cpu_count()}", "comma-separated worker counts",
+                      flag_values=fv)
+  flags.DEFINE_string("output", "", "directory for the JSON and the plot", flag_values=fv)
+
+
+def main(argv=None):
+  args = cli.parse_flags(define_flags, argv, __doc__)
+  from mono_vifi_jax.data import kitti, pipeline  # pylint: disable=import-outside-toplevel
   results = []
   nh, nw = (int(v) for v in args.native.split("x"))
 
@@ -126,4 +131,4 @@ def write(args, results):
 
 
 if __name__ == "__main__":
-  main()
+  cli.run(main)

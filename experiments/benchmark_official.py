@@ -53,7 +53,6 @@ times and the per-round ratio ours/official to the JSON. This needs JAX and
 this package importable next to torch and torchvision.
 """
 
-import argparse
 import importlib
 import json
 import math
@@ -61,6 +60,10 @@ import os
 import sys
 import time
 import types
+
+from absl import flags
+
+from mono_vifi_jax import cli
 
 
 def _stub(name: str, shims: list, why: str, **attrs) -> None:
@@ -440,32 +443,36 @@ def run_both(args) -> dict:
   return summary
 
 
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("official_repo", None, "a checkout of LiuJF1226/Mono-ViFI", required=True,
+                      flag_values=fv)
+  flags.DEFINE_string("config", "configs/resnet18/ResNet18_KITTI_MR.txt",
+                      "official config file, relative to the checkout", flag_values=fv)
+  flags.DEFINE_enum("mode", "step", ("step", "single", "multi"),
+                    "the train step, or single-/multi-frame inference at batch 1", flag_values=fv)
+  flags.DEFINE_integer("height", 96, "input height", flag_values=fv)
+  flags.DEFINE_integer("width", 320, "input width", flag_values=fv)
+  flags.DEFINE_integer("batch_size", 2, "train-step batch size", flag_values=fv)
+  flags.DEFINE_integer("steps", 5, "timed calls per process", flag_values=fv)
+  flags.DEFINE_integer("rounds", 2, "processes per side with --side both, interleaved",
+                       flag_values=fv)
+  flags.DEFINE_enum("side", "both", ("both", "official"),
+                    "both sides in separate processes, or only the official one here",
+                    flag_values=fv)
+  flags.DEFINE_integer("threads", 0, "torch threads (0: torch's default)", flag_values=fv)
+  flags.DEFINE_string("torch_device", "cpu",
+                      "the official side's torch device (cpu, cuda, cuda:1, ...)", flag_values=fv)
+  flags.DEFINE_integer("seed", 0, "seed of the weights and the batch", flag_values=fv)
+  flags.DEFINE_boolean("alternate", False,
+                       "alternate with our jitted step in this process (needs JAX)", flag_values=fv)
+  flags.DEFINE_integer("profile", 0, "with --side official: also profile this many calls "
+                       "(torch.profiler) and report self CPU time by op family", flag_values=fv)
+  flags.DEFINE_string("output", "", "write the results here as JSON", flag_values=fv)
+
+
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--official_repo", required=True, help="a checkout of LiuJF1226/Mono-ViFI")
-  parser.add_argument("--config", default="configs/resnet18/ResNet18_KITTI_MR.txt",
-                      help="official config file, relative to the checkout")
-  parser.add_argument("--mode", choices=("step", "single", "multi"), default="step",
-                      help="the train step, or single-/multi-frame inference at batch 1")
-  parser.add_argument("--height", type=int, default=96)
-  parser.add_argument("--width", type=int, default=320)
-  parser.add_argument("--batch_size", type=int, default=2, help="train-step batch size")
-  parser.add_argument("--steps", type=int, default=5, help="timed calls per process")
-  parser.add_argument("--rounds", type=int, default=2,
-                      help="processes per side with --side both, interleaved")
-  parser.add_argument("--side", choices=("both", "official"), default="both",
-                      help="both sides in separate processes, or only the official one here")
-  parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-  parser.add_argument("--torch_device", default="cpu",
-                      help="the official side's torch device (cpu, cuda, cuda:1, ...)")
-  parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument("--alternate", action="store_true",
-                      help="alternate with our jitted step in this process (needs JAX)")
-  parser.add_argument("--profile", type=int, default=0,
-                      help="with --side official: also profile this many calls (torch.profiler) "
-                           "and report self CPU time by op family")
-  parser.add_argument("--output", default="", help="write the results here as JSON")
-  args = parser.parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
   args.official_repo = check_checkout(args.official_repo)
   if args.alternate and args.mode != "step":
     raise SystemExit("error: --alternate times the train step only (--mode step)")
@@ -481,4 +488,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -13,14 +13,23 @@
   python experiments/build_dataset.py kitti_gt --raw_dir /data/kitti_raw \
       --split test=splits/eigen/test_files.txt --output /data/gt_depths.npz
 
+Usage: ``build_dataset.py KIND [flags]``, KIND one of ``kitti``, ``kitti_gt``,
+``cityscapes``, ``make3d``, ``folder``, ``synthetic``; ``--split`` and ``--gt``
+are repeated, once per split.
+
 Prints the store directory: pass it as ``--config.dataset.store_dir``. The raw
 folders are only read; everything is written under ``--data_dir``. Bad input
 (a missing frame, a corrupt image, a missing intrinsics file, a short sequence)
 stops before anything is written, with one message naming the file.
 """
 
-import argparse
 import sys
+
+from absl import flags
+
+from mono_vifi_jax import cli
+
+KINDS = ("kitti", "kitti_gt", "cityscapes", "make3d", "folder", "synthetic")
 
 
 def _pairs(items, what):
@@ -33,27 +42,31 @@ def _pairs(items, what):
   return out
 
 
-def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("kind", choices=["kitti", "kitti_gt", "cityscapes", "make3d", "folder", "synthetic"])
-  p.add_argument("--raw_dir", help="the raw dataset root (read only)")
-  p.add_argument("--data_dir", help="where the store is written")
-  p.add_argument("--split", action="append", help="NAME=FILE (kitti) or NAME=seq1,seq2 (folder)")
-  p.add_argument("--gt", action="append", help="kitti: NAME=gt_depths.npz for a split")
-  p.add_argument("--train_files")
-  p.add_argument("--test_files")
-  p.add_argument("--gt_depth_dir")
-  p.add_argument("--collect_train", action="store_true", help="cityscapes: every train sequence")
-  p.add_argument("--stride", type=int, default=1, help="folder: keep every n-th frame")
-  p.add_argument("--static_threshold", type=float, default=0.0,
-                 help="folder: drop frames whose mean abs difference to the last kept one is below this")
-  p.add_argument("--synthetic_config", default="small", help="synthetic: tiny, small or kitti")
-  p.add_argument("--output", help="kitti_gt: the .npz to write")
-  return p
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``); the positional KIND is checked in ``main``."""
+  flags.DEFINE_string("raw_dir", None, "the raw dataset root (read only)", flag_values=fv)
+  flags.DEFINE_string("data_dir", None, "where the store is written", flag_values=fv)
+  flags.DEFINE_multi_string("split", [], "NAME=FILE (kitti, kitti_gt) or NAME=seq1,seq2 (folder)",
+                            flag_values=fv)
+  flags.DEFINE_multi_string("gt", [], "kitti: NAME=gt_depths.npz for a split", flag_values=fv)
+  flags.DEFINE_string("train_files", None, "cityscapes: the train split file", flag_values=fv)
+  flags.DEFINE_string("test_files", None, "cityscapes, make3d: the test split file",
+                      flag_values=fv)
+  flags.DEFINE_string("gt_depth_dir", None, "cityscapes: the folder of ground-truth depths",
+                      flag_values=fv)
+  flags.DEFINE_boolean("collect_train", False, "cityscapes: every train sequence", flag_values=fv)
+  flags.DEFINE_integer("stride", 1, "folder: keep every n-th frame", flag_values=fv)
+  flags.DEFINE_float("static_threshold", 0.0, "folder: drop frames whose mean abs difference to "
+                     "the last kept one is below this", flag_values=fv)
+  flags.DEFINE_string("synthetic_config", "small", "synthetic: tiny, small or kitti",
+                      flag_values=fv)
+  flags.DEFINE_string("output", None, "kitti_gt: the .npz to write", flag_values=fv)
 
 
 def main(argv=None) -> int:
-  args = build_parser().parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__, positional=("kind",))
+  if args.kind not in KINDS:
+    raise cli.UsageError(f"KIND {args.kind!r}: expected one of {', '.join(KINDS)}")
   from mono_vifi_jax.data.errors import DataError  # pylint: disable=import-outside-toplevel
   try:
     if args.kind == "synthetic":
@@ -89,4 +102,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -21,7 +21,6 @@ Sections, each timed and recorded even when another fails:
 tests of one file, so that the tests can check the script on a CPU.
 """
 
-import argparse
 import json
 import os
 import subprocess
@@ -33,19 +32,22 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
   sys.path.insert(0, _ROOT)
 
+from absl import flags  # noqa: E402
+
+from mono_vifi_jax import cli  # noqa: E402
+
 PARITY_TESTS = ("tests/test_warp.py", "tests/test_geometry.py", "tests/test_losses.py",
                 "tests/test_flow_encoding.py", "tests/test_layers.py")
 DRY_PARITY_TESTS = ("tests/test_flow_encoding.py",)
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--output", required=True, help="the JSON to write")
-  p.add_argument("--official_repo", default="", help="a checkout of the official code (section 3)")
-  p.add_argument("--dry", action="store_true", help="tiny sizes, for a CPU")
-  p.add_argument("--steps", type=int, default=5, help="timed calls per measurement")
-  return p.parse_args(argv)
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("output", None, "the JSON to write", required=True, flag_values=fv)
+  flags.DEFINE_string("official_repo", "", "a checkout of the official code (section 3)",
+                      flag_values=fv)
+  flags.DEFINE_boolean("dry", False, "tiny sizes, for a CPU", flag_values=fv)
+  flags.DEFINE_integer("steps", 5, "timed calls per measurement", flag_values=fv)
 
 
 def _config(height, width, batch_size, vfi_size="large"):
@@ -152,7 +154,7 @@ def scaling(dry, steps, output):
 
 
 def main(argv=None):
-  args = parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
   import jax  # pylint: disable=import-outside-toplevel
   steps = 1 if args.dry else args.steps
   dev = jax.devices()[0]
@@ -184,4 +186,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -11,35 +11,50 @@ against the exact middle frame (``vfi_training.SyntheticMidframes``,
 teacher's training triplets); gap 1 is what Mono-ViFI asks of it (t ± ½).
 """
 
-import argparse
 import json
-import sys
 import time
 
-import jax
+from absl import flags
 
-from mono_vifi_jax import pretrained_io, vfi_training
-from mono_vifi_jax.data import synthetic_tfds
+from mono_vifi_jax import cli
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--vfi_weights", help="a weights directory holding 'vfi' (train_vfi.py's vfi_weights)")
-  p.add_argument("--random_init", action="store_true", help="a freshly initialised IFRNet instead")
-  p.add_argument("--vfi_size", choices=("small", "large"), help="default: the weights' metadata")
-  p.add_argument("--height", type=int, help="image height (default: the weights' metadata, or 64)")
-  p.add_argument("--width", type=int, help="image width (default: the weights' metadata, or 192)")
-  p.add_argument("--gaps", type=float, nargs="+", default=[1.0, 2.0])
-  p.add_argument("--worlds", type=int, default=4, help="synthetic test worlds")
-  p.add_argument("--frames", type=int, default=24, help="start frames per world")
-  p.add_argument("--batch_size", type=int, default=8)
-  p.add_argument("--output", help="write the table here as JSON")
-  return p.parse_args(argv)
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("vfi_weights", None,
+                      "a weights directory holding 'vfi' (train_vfi.py's vfi_weights)",
+                      flag_values=fv)
+  flags.DEFINE_boolean("random_init", False, "a freshly initialised IFRNet instead",
+                       flag_values=fv)
+  flags.DEFINE_enum("vfi_size", None, ("small", "large"), "default: the weights' metadata",
+                    flag_values=fv)
+  flags.DEFINE_integer("height", None, "image height (default: the weights' metadata, or 64)",
+                       flag_values=fv)
+  flags.DEFINE_integer("width", None, "image width (default: the weights' metadata, or 192)",
+                       flag_values=fv)
+  flags.DEFINE_list("gaps", ["1", "2"], "comma-separated gaps, in frames between the two "
+                    "neighbours (e.g. 1,2)", flag_values=fv)
+  flags.DEFINE_integer("worlds", 4, "synthetic test worlds", flag_values=fv)
+  flags.DEFINE_integer("frames", 24, "start frames per world", flag_values=fv)
+  flags.DEFINE_integer("batch_size", 8, "batch size", flag_values=fv)
+  flags.DEFINE_string("output", None, "write the table here as JSON", flag_values=fv)
+
+
+def _gaps(values):
+  try:
+    return [float(v) for v in values]
+  except ValueError:
+    raise cli.UsageError(f"--gaps {','.join(values)}: expected comma-separated numbers") from None
 
 
 def main(argv=None) -> dict:
   """Prints and returns ``{"rows": [{"gap", "psnr", "psnr_average_baseline", ...}], ...}``."""
-  args = parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
+  gaps = _gaps(args.gaps)
+  # pylint: disable=import-outside-toplevel
+  import jax
+  from mono_vifi_jax import pretrained_io, vfi_training
+  from mono_vifi_jax.data import synthetic_tfds
   if bool(args.vfi_weights) == bool(args.random_init):
     raise ValueError("pass exactly one of --vfi_weights DIR and --random_init")
   meta = {}
@@ -60,7 +75,7 @@ def main(argv=None) -> dict:
   print(f"IFRNet-{size} at {width}x{height}, {args.worlds} synthetic test worlds x {args.frames} "
         f"triplets per gap")
   print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8}")
-  for gap in args.gaps:
+  for gap in gaps:
     start = time.time()
     reader = vfi_training.SyntheticMidframes(seeds, args.frames, gap, height, width)
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
@@ -76,15 +91,5 @@ def main(argv=None) -> dict:
   return result
 
 
-def cli(argv=None) -> int:
-  """``main`` with bad inputs reported as one line instead of a traceback."""
-  try:
-    main(argv)
-  except (FileNotFoundError, ValueError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
-  return 0
-
-
 if __name__ == "__main__":
-  sys.exit(cli())
+  cli.run(main)

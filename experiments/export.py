@@ -15,7 +15,6 @@ difference from the JAX predictor. ONNX needs the ``[export]`` extra
 programs.
 """
 
-import argparse
 import json
 import os
 import sys
@@ -24,24 +23,34 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
   sys.path.insert(0, _ROOT)
 
+from absl import flags  # noqa: E402
+
+from mono_vifi_jax import cli  # noqa: E402
+
+
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("weights", "", "a weights directory (train.py's <workdir>/weights, or "
+                      "converted official weights)", flag_values=fv)
+  flags.DEFINE_string("vfi_weights", "", "the interpolator, if --weights has none", flag_values=fv)
+  flags.DEFINE_enum("model", "both", ("single", "multi", "both"), "the models to export",
+                    flag_values=fv)
+  flags.DEFINE_enum("format", "stablehlo", ("stablehlo", "onnx", "both"), "the program formats",
+                    flag_values=fv)
+  flags.DEFINE_string("output", None, "directory for the programs and export.json", required=True,
+                      flag_values=fv)
+  flags.DEFINE_integer("height", None, "network height (default: the weights')", flag_values=fv)
+  flags.DEFINE_integer("width", None, "network width (default: the weights')", flag_values=fv)
+  flags.DEFINE_integer("batch", 1, "the programs' fixed batch size", flag_values=fv)
+  flags.DEFINE_boolean("check", False, "run each export and compare with JAX", flag_values=fv)
+  flags.DEFINE_boolean("random_init", False,
+                       "export freshly initialised networks (needs --height and --width)",
+                       flag_values=fv)
+  flags.DEFINE_string("backbone", "resnet18", "with --random_init", flag_values=fv)
+
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--weights", default="", help="a weights directory (train.py's <workdir>/weights, "
-                                               "or converted official weights)")
-  p.add_argument("--vfi_weights", default="", help="the interpolator, if --weights has none")
-  p.add_argument("--model", choices=("single", "multi", "both"), default="both")
-  p.add_argument("--format", choices=("stablehlo", "onnx", "both"), default="stablehlo")
-  p.add_argument("--output", required=True, help="directory for the programs and export.json")
-  p.add_argument("--height", type=int, default=None, help="network height (default: the weights')")
-  p.add_argument("--width", type=int, default=None, help="network width (default: the weights')")
-  p.add_argument("--batch", type=int, default=1, help="the programs' fixed batch size")
-  p.add_argument("--check", action="store_true", help="run each export and compare with JAX")
-  p.add_argument("--random_init", action="store_true",
-                 help="export freshly initialised networks (needs --height and --width)")
-  p.add_argument("--backbone", default="resnet18", help="with --random_init")
-  args = p.parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
 
   from mono_vifi_jax import export as export_lib  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax.evaluation import predictor as predictor_lib  # pylint: disable=import-outside-toplevel
@@ -76,4 +85,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -39,7 +39,6 @@ Pillow 10) is set to ``Image.LANCZOS``, which it was an alias of;
 stubbed when not installed; ``datasets/__init__.py`` is bypassed.
 """
 
-import argparse
 import contextlib
 import importlib
 import json
@@ -51,9 +50,11 @@ import tempfile
 import types
 from typing import Dict, List, Sequence, Tuple
 
+from absl import flags
 import numpy as np
 from PIL import Image
 
+from mono_vifi_jax import cli
 from mono_vifi_jax.data import augment, cityscapes, kitti, pipeline, synthetic
 
 KITTI_DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
@@ -320,16 +321,21 @@ def compare_samples(table: Table, dataset: str, official_ds, mono_dataset, split
   return counts
 
 
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("official_repo", None, "a checkout of LiuJF1226/Mono-ViFI", required=True,
+                      flag_values=fv)
+  flags.DEFINE_enum("dataset", "both", ("kitti", "cityscapes", "both"), "the loaders to compare",
+                    flag_values=fv)
+  flags.DEFINE_integer("height", 192, "network input height", flag_values=fv)
+  flags.DEFINE_integer("width", 640, "network input width", flag_values=fv)
+  flags.DEFINE_integer("samples", 8, "training samples per dataset", flag_values=fv)
+  flags.DEFINE_integer("seed", 0, "world and draws", flag_values=fv)
+  flags.DEFINE_boolean("no_affine", False, "the loaders without the affine view", flag_values=fv)
+
+
 def main(argv: Sequence[str] = None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--official_repo", required=True, help="a checkout of LiuJF1226/Mono-ViFI")
-  parser.add_argument("--dataset", choices=("kitti", "cityscapes", "both"), default="both")
-  parser.add_argument("--height", type=int, default=192, help="network input height")
-  parser.add_argument("--width", type=int, default=640, help="network input width")
-  parser.add_argument("--samples", type=int, default=8, help="training samples per dataset")
-  parser.add_argument("--seed", type=int, default=0, help="world and draws")
-  parser.add_argument("--no_affine", action="store_true", help="the loaders without the affine view")
-  args = parser.parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
   pipeline.check_size(args.height, args.width)
   repo = os.path.abspath(args.official_repo)
   shims: List[str] = []
@@ -378,4 +384,4 @@ def main(argv: Sequence[str] = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -25,7 +25,6 @@ Runtime shims, each reported in the output when used:
 Exits with status 1 when an error exceeds ``--tol`` (relative).
 """
 
-import argparse
 import copy
 import importlib
 import os
@@ -36,12 +35,13 @@ import time
 import types
 from typing import Dict, List, Sequence, Tuple
 
+from absl import flags
 import jax
 import numpy as np
 import torch
 from torch import nn
 
-from mono_vifi_jax import convert, pretrained_io, weights
+from mono_vifi_jax import cli, convert, pretrained_io, weights
 from mono_vifi_jax.models.depth_decoder import DepthDecoder
 from mono_vifi_jax.models.fusion import FusionModule
 from mono_vifi_jax.models import ifrnet
@@ -398,19 +398,24 @@ def check_fusion(table, nets, conv, frames, flows, rng):
               dec(conv["depth_mf"], [nhwc(f) for f in fused_t]), nhwc(disp_t))
 
 
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("official_repo", None, "a checkout of LiuJF1226/Mono-ViFI", required=True,
+                      flag_values=fv)
+  flags.DEFINE_integer("height", 192, "input height", flag_values=fv)
+  flags.DEFINE_integer("width", 640, "input width", flag_values=fv)
+  flags.DEFINE_integer("batch", 2, "batch size", flag_values=fv)
+  flags.DEFINE_integer("seed", 0, "seed of the weights and the inputs", flag_values=fv)
+  flags.DEFINE_float("flow_gain", 20.0,
+                     "scale of the random IFRNet flow outputs (default init gives < 1 px)",
+                     flag_values=fv)
+  flags.DEFINE_float("tol", 1e-4, "largest acceptable max rel error", flag_values=fv)
+  flags.DEFINE_string("keep", None, "write the checkpoints and converted weights here instead of "
+                      "a temporary folder", flag_values=fv)
+
+
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--official_repo", required=True, help="a checkout of LiuJF1226/Mono-ViFI")
-  parser.add_argument("--height", type=int, default=192)
-  parser.add_argument("--width", type=int, default=640)
-  parser.add_argument("--batch", type=int, default=2)
-  parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument("--flow_gain", type=float, default=20.0,
-                      help="scale of the random IFRNet flow outputs (default init gives < 1 px)")
-  parser.add_argument("--tol", type=float, default=1e-4, help="largest acceptable max rel error")
-  parser.add_argument("--keep", help="write the checkpoints and converted weights here instead "
-                                     "of a temporary folder")
-  args = parser.parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
   jax.config.update("jax_default_matmul_precision", "highest")
   start = time.time()
 
@@ -456,4 +461,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -50,7 +50,6 @@ It needs what ``benchmark_official.py`` needs (torch, torchvision,
 configargparse) beside JAX and this package.
 """
 
-import argparse
 import contextlib
 import functools
 import os
@@ -58,9 +57,10 @@ import sys
 import tempfile
 import time
 
+from absl import flags
 import numpy as np
 
-from mono_vifi_jax import mono_vifi
+from mono_vifi_jax import cli, mono_vifi
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import benchmark_official  # noqa: E402  pylint: disable=wrong-import-position
@@ -196,35 +196,41 @@ def _float64_everywhere() -> None:
       module.jnp = Float64Numpy()
 
 
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("official_repo", None, "a checkout of LiuJF1226/Mono-ViFI", required=True,
+                      flag_values=fv)
+  flags.DEFINE_string("config", "configs/resnet18/ResNet18_KITTI_MR.txt",
+                      "official config file, relative to the checkout", flag_values=fv)
+  flags.DEFINE_enum("data", "synthetic", ("synthetic", "random"),
+                    "the batch: our pipeline on the synthetic world, or data.fake.random_batch",
+                    flag_values=fv)
+  flags.DEFINE_integer("height", 64, "input height", flag_values=fv)
+  flags.DEFINE_integer("width", 192, "input width", flag_values=fv)
+  flags.DEFINE_integer("batch", 2, "batch size", flag_values=fv)
+  flags.DEFINE_integer("seed", 0, "seed of the weights and the batch", flag_values=fv)
+  flags.DEFINE_float("flow_gain", 20.0,
+                     "scale of the random IFRNet flow outputs (default init gives < 1 px)",
+                     flag_values=fv)
+  flags.DEFINE_float("tol", 1e-4,
+                     "largest max rel error of the losses, running statistics and clip norm",
+                     flag_values=fv)
+  flags.DEFINE_float("grad_tol", 2e-2, "largest max rel error of a network's gradient (float32 "
+                     "conditioning: see the module docstring)", flag_values=fv)
+  flags.DEFINE_float("update_tol", 2e-3, "largest max rel error of a network's update (new − old "
+                     "carries the parameters' float32 rounding)", flag_values=fv)
+  flags.DEFINE_float("image_noise", 0.0, "diagnostic: add U(0, this) noise to every image, "
+                     "breaking exact ties of flat regions in the max-pools (on the synthetic batch "
+                     "it changes the gradient errors little)", flag_values=fv)
+  flags.DEFINE_boolean("ours_float64", False, "diagnostic: run our side in float64 (every float32 "
+                       "of this package becomes float64) to tell rounding from a difference in "
+                       "the maths", flag_values=fv)
+  flags.DEFINE_string("dump", None, "save both sides' gradients here (.npz, flattened paths)",
+                      flag_values=fv)
+
+
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--official_repo", required=True, help="a checkout of LiuJF1226/Mono-ViFI")
-  parser.add_argument("--config", default="configs/resnet18/ResNet18_KITTI_MR.txt",
-                      help="official config file, relative to the checkout")
-  parser.add_argument("--data", choices=("synthetic", "random"), default="synthetic")
-  parser.add_argument("--height", type=int, default=64)
-  parser.add_argument("--width", type=int, default=192)
-  parser.add_argument("--batch", type=int, default=2)
-  parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument("--flow_gain", type=float, default=20.0,
-                      help="scale of the random IFRNet flow outputs (default init gives < 1 px)")
-  parser.add_argument("--tol", type=float, default=1e-4,
-                      help="largest max rel error of the losses, running statistics and clip norm")
-  parser.add_argument("--grad_tol", type=float, default=2e-2,
-                      help="largest max rel error of a network's gradient (float32 conditioning: "
-                           "see the module docstring)")
-  parser.add_argument("--update_tol", type=float, default=2e-3,
-                      help="largest max rel error of a network's update (new − old carries the "
-                           "parameters' float32 rounding)")
-  parser.add_argument("--image_noise", type=float, default=0.0,
-                      help="diagnostic: add U(0, this) noise to every image, breaking exact ties "
-                           "of flat regions in the max-pools (on the synthetic batch it changes the "
-                           "gradient errors little)")
-  parser.add_argument("--ours_float64", action="store_true",
-                      help="diagnostic: run our side in float64 (every float32 of this package "
-                           "becomes float64) to tell rounding from a difference in the maths")
-  parser.add_argument("--dump", help="save both sides' gradients here (.npz, flattened paths)")
-  args = parser.parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
   start = time.time()
 
   # pylint: disable=import-outside-toplevel
@@ -343,4 +349,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main)

@@ -36,23 +36,23 @@ Run::
       --ply --intrinsics 721.5,721.5,609.6,172.9 --scale 5.4
 """
 
-import argparse
 import collections
 import os
 import sys
 from typing import Any, Dict, List, Optional, Tuple
 
+from absl import flags
 import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from mono_vifi_jax import visualize
+from mono_vifi_jax import cli, visualize
 from mono_vifi_jax.evaluation import metric_scale, metrics
 from mono_vifi_jax.evaluation import predictor as predictor_lib
 from mono_vifi_jax.evaluation import protocols, streaming
 from mono_vifi_jax.evaluation.inputs import (InputError, list_inputs, read_image, read_intrinsics,
                                              video_fps, video_frames, with_neighbours)
-from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
+from mono_vifi_jax.evaluation.predictor import Predictor
 
 GIF_MAX_WIDTH = 1280
 SUFFIX = {"disp": "", "disp_mf": "_mf"}
@@ -62,33 +62,38 @@ SUFFIX = {"disp": "", "disp_mf": "_mf"}
 # Prediction
 # ----------------------------------------------------------------------------
 
-def parse_args(argv=None) -> argparse.Namespace:
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--weights", required=True, help="pretrained_io directory (converted or trained)")
-  p.add_argument("--vfi_weights", help="separate pretrained_io directory holding 'vfi'")
-  p.add_argument("--input", required=True, help="an image, a folder of images or a video file")
-  p.add_argument("--output", required=True, help="output directory")
-  p.add_argument("--model", default="both", choices=("single", "multi", "both"))
-  p.add_argument("--vfi_size", choices=("small", "large"))
-  p.add_argument("--height", type=int, help="network height (default: metadata)")
-  p.add_argument("--width", type=int, help="network width (default: metadata)")
-  p.add_argument("--batch_size", type=int, default=4)
-  p.add_argument("--stream", action="store_true",
-                 help="frame by frame, each frame encoded once (one frame of latency)")
-  p.add_argument("--post_process", action="store_true", help="flip post-processing blend")
-  p.add_argument("--scale", type=float, default=1.0, help="multiplies the saved depth")
-  p.add_argument("--camera_height", type=float, metavar="METRES",
-                 help="save metric depth: scale each frame by a ground-plane fit and this camera "
-                      "height (KITTI: 1.65); needs --intrinsics")
-  p.add_argument("--ply", action="store_true", help="also write .ply point clouds")
-  p.add_argument("--intrinsics", help="3x3 K file or fx,fy,cx,cy (pixels of the input)")
-  p.add_argument("--max_depth_ply", type=float, help="drop points farther than this")
-  p.add_argument("--max_frames", type=int, help="stop after N frames")
-  p.add_argument("--fps", type=float,
-                 help="frame rate of demo.mp4/gif (default: the video's, or 10)")
-  p.add_argument("--no_video", action="store_true", help="skip demo.gif / demo.mp4")
-  return p.parse_args(argv)
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("weights", None, "pretrained_io directory (converted or trained)",
+                      required=True, flag_values=fv)
+  flags.DEFINE_string("vfi_weights", None, "separate pretrained_io directory holding 'vfi'",
+                      flag_values=fv)
+  flags.DEFINE_string("input", None, "an image, a folder of images or a video file", required=True,
+                      flag_values=fv)
+  flags.DEFINE_string("output", None, "output directory", required=True, flag_values=fv)
+  flags.DEFINE_enum("model", "both", ("single", "multi", "both"),
+                    "single-frame depth, multi-frame depth, or both", flag_values=fv)
+  flags.DEFINE_enum("vfi_size", None, ("small", "large"),
+                    "the interpolator of multi-frame depth (default: metadata)", flag_values=fv)
+  flags.DEFINE_integer("height", None, "network height (default: metadata)", flag_values=fv)
+  flags.DEFINE_integer("width", None, "network width (default: metadata)", flag_values=fv)
+  flags.DEFINE_integer("batch_size", 4, "frames per network call", flag_values=fv)
+  flags.DEFINE_boolean("stream", False,
+                       "frame by frame, each frame encoded once (one frame of latency)",
+                       flag_values=fv)
+  flags.DEFINE_boolean("post_process", False, "flip post-processing blend", flag_values=fv)
+  flags.DEFINE_float("scale", 1.0, "multiplies the saved depth", flag_values=fv)
+  flags.DEFINE_float("camera_height", None, "METRES: save metric depth: scale each frame by a "
+                     "ground-plane fit and this camera height (KITTI: 1.65); needs --intrinsics",
+                     flag_values=fv)
+  flags.DEFINE_boolean("ply", False, "also write .ply point clouds", flag_values=fv)
+  flags.DEFINE_string("intrinsics", None, "3x3 K file or fx,fy,cx,cy (pixels of the input)",
+                      flag_values=fv)
+  flags.DEFINE_float("max_depth_ply", None, "drop points farther than this", flag_values=fv)
+  flags.DEFINE_integer("max_frames", None, "stop after N frames", flag_values=fv)
+  flags.DEFINE_float("fps", None, "frame rate of demo.mp4/gif (default: the video's, or 10)",
+                     flag_values=fv)
+  flags.DEFINE_boolean("no_video", False, "skip demo.gif / demo.mp4", flag_values=fv)
 
 
 def _save_frame(out_dir: str, name: str, key: str, disp: np.ndarray, image: np.ndarray,
@@ -125,7 +130,7 @@ def main(argv=None) -> Dict[str, Any]:
 
   With ``--camera_height`` also ``"scales"``: one record per frame and output.
   """
-  args = parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
   kind, files = list_inputs(args.input)
   K = None
   if args.ply:
@@ -280,15 +285,5 @@ def main(argv=None) -> Dict[str, Any]:
   return result
 
 
-def cli(argv=None) -> int:
-  """``main`` with bad inputs reported as one line instead of a traceback."""
-  try:
-    main(argv)
-  except (InputError, CheckpointError, FileNotFoundError, ValueError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
-  return 0
-
-
 if __name__ == "__main__":
-  sys.exit(cli())
+  cli.run(main)

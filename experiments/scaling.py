@@ -19,7 +19,6 @@ a fixed random batch: the input pipeline is not timed. On several hosts, start
 it on each with ``--coordinator``, ``--num_processes`` and ``--process_id``.
 """
 
-import argparse
 import json
 import os
 import sys
@@ -28,29 +27,35 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
   sys.path.insert(0, _ROOT)
 
+from absl import flags  # noqa: E402
+
+from mono_vifi_jax import cli  # noqa: E402
+
 MODES = ("weak", "strong")
 
 
-def parse_args(argv=None):
-  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--devices", default="1,2,4,8",
-                 help="comma-separated device counts (those above the devices present are skipped)")
-  p.add_argument("--mode", choices=MODES + ("both",), default="both")
-  p.add_argument("--per_device_batch", type=int, default=2)
-  p.add_argument("--global_batch", type=int, default=0,
-                 help="strong scaling's fixed global batch (0: largest count × per_device_batch)")
-  p.add_argument("--height", type=int, default=192)
-  p.add_argument("--width", type=int, default=640)
-  p.add_argument("--backbone", default="resnet18", choices=("resnet18", "litemono", "dhrnet"))
-  p.add_argument("--vfi_size", default="large", choices=("small", "large"))
-  p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
-  p.add_argument("--steps", type=int, default=3, help="timed calls after the first")
-  p.add_argument("--output", required=True, help="directory for scaling.json and scaling.png")
-  p.add_argument("--coordinator", default="", help="host:port of process 0 (multi-host)")
-  p.add_argument("--num_processes", type=int, default=1)
-  p.add_argument("--process_id", type=int, default=0)
-  return p.parse_args(argv)
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  flags.DEFINE_string("devices", "1,2,4,8", "comma-separated device counts (those above the "
+                      "devices present are skipped)", flag_values=fv)
+  flags.DEFINE_enum("mode", "both", MODES + ("both",), "weak or strong scaling, or both",
+                    flag_values=fv)
+  flags.DEFINE_integer("per_device_batch", 2, "batch per device (weak scaling)", flag_values=fv)
+  flags.DEFINE_integer("global_batch", 0, "strong scaling's fixed global batch (0: largest count "
+                       "× per_device_batch)", flag_values=fv)
+  flags.DEFINE_integer("height", 192, "input height", flag_values=fv)
+  flags.DEFINE_integer("width", 640, "input width", flag_values=fv)
+  flags.DEFINE_enum("backbone", "resnet18", ("resnet18", "litemono", "dhrnet"), "depth encoder",
+                    flag_values=fv)
+  flags.DEFINE_enum("vfi_size", "large", ("small", "large"), "the interpolator (teacher)",
+                    flag_values=fv)
+  flags.DEFINE_enum("dtype", "float32", ("float32", "bfloat16"), "compute dtype", flag_values=fv)
+  flags.DEFINE_integer("steps", 3, "timed calls after the first", flag_values=fv)
+  flags.DEFINE_string("output", None, "directory for scaling.json and scaling.png", required=True,
+                      flag_values=fv)
+  flags.DEFINE_string("coordinator", "", "host:port of process 0 (multi-host)", flag_values=fv)
+  flags.DEFINE_integer("num_processes", 1, "number of processes (multi-host)", flag_values=fv)
+  flags.DEFINE_integer("process_id", 0, "this process's index (multi-host)", flag_values=fv)
 
 
 def step_config(args):
@@ -123,7 +128,7 @@ def plot(path, results):
 
 
 def main(argv=None):
-  args = parse_args(argv)
+  args = cli.parse_flags(define_flags, argv, __doc__)
   import jax  # pylint: disable=import-outside-toplevel
   if args.coordinator:
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
@@ -172,4 +177,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  main()
+  cli.run(main)

@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 import experiment_scripts
-from mono_vifi_jax import pretrained_io, visualize
+from mono_vifi_jax import cli, pretrained_io, visualize
 from mono_vifi_jax.data import kitti
 from mono_vifi_jax.data import synthetic
 from mono_vifi_jax.data.errors import DataError
@@ -342,9 +342,11 @@ def test_predict_script_bad_inputs(tmp_path, weights_dir, capsys):
   k_file.write_text("100 0 50\n0 100 20\n")
   with pytest.raises(predict_script.InputError, match="6 numbers; a 3x3 K needs 9"):
     predict_script.read_intrinsics(str(k_file))
-  # The command line reports one line and exits with 2.
-  assert predict_script.cli(base + ["--input", str(bad)]) == 2
-  assert "error: " in capsys.readouterr().err
+  # The command line reports one line and exits with 1.
+  with pytest.raises(SystemExit) as exit_info:
+    cli.run(predict_script.main, base + ["--input", str(bad)])
+  assert exit_info.value.code == 1
+  assert capsys.readouterr().err.startswith("error: ")
 
 
 # ----------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from torch_ref import torch
 
 import experiment_scripts
 
-from mono_vifi_jax import metric_writer, pretrained_io, vfi_training as vt
+from mono_vifi_jax import cli, metric_writer, pretrained_io, vfi_training as vt
 from mono_vifi_jax.data import pipeline, synthetic, synthetic_tfds
 from mono_vifi_jax.models import ifrnet
 
@@ -289,7 +289,11 @@ def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(
   # Half the motion: the neighbours' average is closer to the middle frame at the 1-frame gap.
   assert res["rows"][0]["psnr_average_baseline"] > res["rows"][1]["psnr_average_baseline"]
   assert "IFRNet-small at 160x48" in capsys.readouterr().out
-  assert tool.cli(["--random_init", "--vfi_weights", "x"]) == 2
+  with pytest.raises(SystemExit) as exit_info:
+    cli.run(tool.main, ["--random_init", "--vfi_weights", "x"])
+  assert exit_info.value.code == 1
+  err = capsys.readouterr().err
+  assert err == "error: pass exactly one of --vfi_weights DIR and --random_init\n"
 
 
 @pytest.mark.parametrize("variant, size, hw, crop, dataset", [
