@@ -27,33 +27,37 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
   sys.path.insert(0, _ROOT)
 
-from absl import app, flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+from absl import flags  # noqa: E402
 
-from mono_vifi_jax import benchmarking  # noqa: E402
-
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR", "Run configuration.",
-    lock_config=True)
-_MODE = flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
-                          "The train step, or single-/multi-frame inference (stream: per new frame of a video).")
-_STEPS = flags.DEFINE_integer("steps", 5, "Timed calls after the compiled first one.")
-_BATCH = flags.DEFINE_integer("batch_size", 1, "Inference batch size (the step uses config.batch_size).")
-_VFI_SIZE = flags.DEFINE_enum("vfi_size", "small", ("small", "large"),
-                              "The interpolator of multi-frame inference.")
-_OUTPUT = flags.DEFINE_string("output", "", "Write the results here as JSON.")
+from mono_vifi_jax import benchmarking, cli  # noqa: E402
 
 
-def main(argv):
-  del argv
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  cli.define_config_file(
+      "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR",
+      "Run configuration.", flag_values=fv, lock_config=True)
+  flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
+                    "The train step, or single-/multi-frame inference (stream: per new frame of a "
+                    "video).", flag_values=fv)
+  flags.DEFINE_integer("steps", 5, "Timed calls after the compiled first one.", flag_values=fv)
+  flags.DEFINE_integer("batch_size", 1, "Inference batch size (the step uses config.batch_size).",
+                       flag_values=fv)
+  flags.DEFINE_enum("vfi_size", "small", ("small", "large"),
+                    "The interpolator of multi-frame inference.", flag_values=fv)
+  flags.DEFINE_string("output", "", "Write the results here as JSON.", flag_values=fv)
+
+
+def main(argv=None):
+  args = cli.parse_flags(define_flags, argv, __doc__)
   import jax  # pylint: disable=import-outside-toplevel
 
-  config = _CONFIG.value
+  config = args.config
   dev = jax.devices()[0]
-  result = {"mode": _MODE.value, "config": config.name, "height": config.height,
+  result = {"mode": args.mode, "config": config.name, "height": config.height,
             "width": config.width, "backbone": config.backbone, "dtype": config.dtype,
             "devices": jax.device_count(), "device_kind": getattr(dev, "device_kind", dev.platform)}
-  if _MODE.value == "step":
+  if args.mode == "step":
     compiled, state, batch, compile_s = benchmarking.compile_step(config)
     holder = {"state": state}
 
@@ -65,26 +69,26 @@ def main(argv):
     result.update(batch_size=batch_size, vfi_size=config.vfi_size,
                   xla_program_bytes=benchmarking.program_memory(compiled))
   else:
-    run, compiled, compile_s = benchmarking.compile_inference(config, _MODE.value, _BATCH.value,
-                                                              _VFI_SIZE.value)
+    run, compiled, compile_s = benchmarking.compile_inference(config, args.mode, args.batch_size,
+                                                              args.vfi_size)
     result["xla_program_bytes"] = benchmarking.program_memory(compiled)
-    batch_size = _BATCH.value
-    result.update(batch_size=batch_size, vfi_size=_VFI_SIZE.value if _MODE.value == "multi" else None)
+    batch_size = args.batch_size
+    result.update(batch_size=batch_size, vfi_size=args.vfi_size if args.mode == "multi" else None)
   result["xla_flops_per_call"] = benchmarking.program_flops(compiled)
-  sec, times = benchmarking.time_calls(run, _STEPS.value)
+  sec, times = benchmarking.time_calls(run, args.steps)
   mem, mem_kind = benchmarking.peak_memory_bytes()
   result.update({
       "compile_s": round(compile_s, 2), "sec_per_step": round(sec, 4),
       "samples_per_sec": round(batch_size / sec, 3), "step_times": [round(t, 4) for t in times],
       "peak_memory_bytes": mem, "peak_memory_kind": mem_kind,
   })
-  if _MODE.value == "step":
+  if args.mode == "step":
     result["loss"] = float(holder["metrics"]["loss"])
   print(json.dumps(result, indent=2))
-  if _OUTPUT.value:
-    with open(_OUTPUT.value, "w") as f:
+  if args.output:
+    with open(args.output, "w") as f:
       json.dump(result, f, indent=2)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

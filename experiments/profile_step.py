@@ -36,19 +36,9 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
   sys.path.insert(0, _ROOT)
 
-from absl import app, flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+from absl import flags  # noqa: E402
 
-from mono_vifi_jax import benchmarking  # noqa: E402
-
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR", "Run configuration.",
-    lock_config=True)
-_MODE = flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
-                          "The train step, or single-/multi-frame inference (batch 1, IFRNet-S).")
-_STEPS = flags.DEFINE_integer("steps", 2, "Profiled steps after the compiled first one.")
-_TOP = flags.DEFINE_integer("top", 25, "Rows of the table of single instructions.")
-_OUTPUT = flags.DEFINE_string("output", "", "Write the per-instruction times here as JSON.")
+from mono_vifi_jax import benchmarking, cli  # noqa: E402
 
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.+?)\s+([\w\-]+)\((.*)$")
 _COMP = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
@@ -181,12 +171,26 @@ def table(rows, total, title, key_name):
   return "\n".join(lines)
 
 
-def main(argv):
-  del argv
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  cli.define_config_file(
+      "config", os.path.join(_ROOT, "configs", "depth.py") + ":ResNet18_KITTI_MR",
+      "Run configuration.", flag_values=fv, lock_config=True)
+  flags.DEFINE_enum("mode", "step", ("step",) + benchmarking.INFERENCE_MODES,
+                    "The train step, or single-/multi-frame inference (batch 1, IFRNet-S).",
+                    flag_values=fv)
+  flags.DEFINE_integer("steps", 2, "Profiled steps after the compiled first one.", flag_values=fv)
+  flags.DEFINE_integer("top", 25, "Rows of the table of single instructions.", flag_values=fv)
+  flags.DEFINE_string("output", "", "Write the per-instruction times here as JSON.",
+                      flag_values=fv)
+
+
+def main(argv=None):
+  args = cli.parse_flags(define_flags, argv, __doc__)
   import jax  # pylint: disable=import-outside-toplevel
 
-  config = _CONFIG.value
-  if _MODE.value == "step":
+  config = args.config
+  if args.mode == "step":
     compiled, state, batch, compile_s = benchmarking.compile_step(config)
     holder = {"state": state}
 
@@ -194,10 +198,10 @@ def main(argv):
       holder["state"], metrics = compiled(holder["state"], batch)
       jax.block_until_ready(metrics)
   else:
-    run, compiled, compile_s = benchmarking.compile_inference(config, _MODE.value)
+    run, compiled, compile_s = benchmarking.compile_inference(config, args.mode)
   instrs, comps = parse_hlo(compiled.as_text())
   run()
-  steps = max(1, _STEPS.value)
+  steps = max(1, args.steps)
   trace_dir = tempfile.mkdtemp(prefix="profile_step_")
   t0 = time.time()
   jax.profiler.start_trace(trace_dir)
@@ -219,21 +223,21 @@ def main(argv):
     rows.append({"hlo_op": op, "ms": round(ms, 3), "family": fam, "pass": phase, "network": net,
                  "op_name": instrs.get(op, ("", None, ""))[2]})
   rows.sort(key=lambda r: -r["ms"])
-  print(f"{_MODE.value}: {config.name} {config.height}x{config.width} batch "
-        f"{config.batch_size if _MODE.value == 'step' else 1}, "
+  print(f"{args.mode}: {config.name} {config.height}x{config.width} batch "
+        f"{config.batch_size if args.mode == 'step' else 1}, "
         f"{jax.devices()[0].device_kind}: compile {compile_s:.1f} s, {wall:.2f} s/step under the "
         f"profiler, {total:.0f} ms/step of op time summed over threads")
   print(table(by_family_pass, total, "By family and pass", "family (pass)"))
   print(table(by_network, total, "By network", "network"))
-  print(f"\nTop {_TOP.value} instructions")
+  print(f"\nTop {args.top} instructions")
   print("| instruction | ms/step | family | pass | network | op_name |")
   print("|---|---:|---|---|---|---|")
-  for r in rows[:_TOP.value]:
+  for r in rows[:args.top]:
     print(f"| {r['hlo_op']} | {r['ms']:.1f} | {r['family']} | {r['pass']} | {r['network']} | "
           f"{r['op_name'][-90:]} |")
-  if _OUTPUT.value:
-    with open(_OUTPUT.value, "w") as f:
-      json.dump({"mode": _MODE.value, "config": config.name, "height": config.height, "width": config.width,
+  if args.output:
+    with open(args.output, "w") as f:
+      json.dump({"mode": args.mode, "config": config.name, "height": config.height, "width": config.width,
                  "batch_size": config.batch_size, "compile_s": compile_s,
                  "sec_per_step_profiled": wall, "op_ms_per_step": total,
                  "by_family": dict(by_family), "by_network": dict(by_network),
@@ -241,4 +245,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

@@ -12,25 +12,30 @@ written to ``<workdir>/vfi_weights`` (load them with
 ``pretrained_io.load_pretrained``) and the test PSNR to ``<workdir>/eval_vfi.json``.
 """
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+from absl import flags, logging
 
-from mono_vifi_jax import vfi_training
-
-_CONFIG = config_flags.DEFINE_config_file("config", None, "configs/vfi.py:<variant>",
-                                          lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "run directory (created; resumed if it exists)")
-flags.mark_flags_as_required(["config", "workdir"])
+from mono_vifi_jax import cli
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  if not flags.FLAGS["verbosity"].present:
-    # Orbax logs several INFO lines per checkpoint; the progress bar says enough.
-    logging.set_verbosity(logging.WARNING)
-  vfi_training.train_vfi(_CONFIG.value, _WORKDIR.value)
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  cli.define_config_file("config", None, "configs/vfi.py:<variant>", flag_values=fv,
+                         lock_config=True)
+  flags.DEFINE_string("workdir", None, "run directory (created; resumed if it exists)",
+                      flag_values=fv)
+  flags.mark_flags_as_required(["config", "workdir"], flag_values=fv)
+  # Orbax logs several INFO lines per checkpoint; the progress bar says enough.
+  flags.DEFINE_integer("verbosity", -1, "absl logging: -1 warnings and errors, 0 also info, "
+                       "1 also debug", flag_values=fv)
+
+
+def main(argv=None):
+  args = cli.parse_flags(define_flags, argv, __doc__)
+  logging.use_absl_handler()
+  logging.set_verbosity(args.verbosity)
+  from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
+  vfi_training.train_vfi(args.config, args.workdir)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)
