@@ -37,8 +37,7 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:  # so that `configs` imports when run as a script
   sys.path.insert(0, _ROOT)
 
-from absl import app, flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+from absl import flags  # noqa: E402
 
 from mono_vifi_jax import cli  # noqa: E402
 
@@ -54,21 +53,21 @@ ARMS = {
 PARTS = ("virtual", "fusion", "consistency", "affine")  # the columns of the table
 WARMUP_DIR = "warmup"
 TABLE_METRICS = ("abs_rel", "sq_rel", "rmse", "a1")
+DEFAULT_CONFIG = os.path.join(_ROOT, "configs", "synthetic_demo.py")
 
-_DEFAULT_CONFIG = os.path.join(_ROOT, "configs", "synthetic_demo.py")
-if __name__ == "__main__":  # before config_flags reads the overrides (and raises on a misspelled one)
-  cli.main_with_clean_errors(lambda: cli.check_overrides(
-      cli.load_config_file(cli.config_file_arg(sys.argv[1:], _DEFAULT_CONFIG)), sys.argv[1:]))
-_CONFIG = config_flags.DEFINE_config_file("config", _DEFAULT_CONFIG,
-                                          "The from-scratch run to ablate.", lock_config=False)
-_WORKDIR = flags.DEFINE_string("workdir", os.path.join("runs", "ablation"), "Ablation directory.")
-_WARMUP_STEPS = flags.DEFINE_integer(
-    "warmup_steps", 0, "Steps of the shared warm-up (0: the config's phases.main.start).")
-_ARM_STEPS = flags.DEFINE_integer("arm_steps", 300, "Steps of every arm after the warm-up.")
-_ARMS = flags.DEFINE_list("arms", list(ARMS), f"Arms to train, of {', '.join(ARMS)}.")
-_QUICK = flags.DEFINE_boolean(
-    "quick", False, "A smoke test: the tiny world at 32x64, an untrained teacher, 2 warm-up steps "
-    "and 1 step per arm.")
+
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
+  cli.define_config_file("config", DEFAULT_CONFIG, "The from-scratch run to ablate "
+                         "(path[:variant]).", flag_values=fv, lock_config=False)
+  flags.DEFINE_string("workdir", os.path.join("runs", "ablation"), "Ablation directory.",
+                      flag_values=fv)
+  flags.DEFINE_integer("warmup_steps", 0, "Steps of the shared warm-up (0: the config's "
+                       "phases.main.start).", flag_values=fv)
+  flags.DEFINE_integer("arm_steps", 300, "Steps of every arm after the warm-up.", flag_values=fv)
+  flags.DEFINE_list("arms", list(ARMS), f"Arms to train, of {', '.join(ARMS)}.", flag_values=fv)
+  flags.DEFINE_boolean("quick", False, "A smoke test: the tiny world at 32x64, an untrained "
+                       "teacher, 2 warm-up steps and 1 step per arm.", flag_values=fv)
 
 
 def quick(config):
@@ -228,19 +227,18 @@ def ablate(config, workdir: str, warmup_steps: int, arm_steps: int, arms, vfi_ba
   return rows
 
 
-def main(argv):
-  del argv
+def main(argv=None):
+  args = cli.parse_flags(define_flags, argv, __doc__)
   from absl import logging  # pylint: disable=import-outside-toplevel
   logging.set_verbosity(logging.WARNING)
   from configs import vfi as vfi_configs  # pylint: disable=import-outside-toplevel
-  config = _CONFIG.value
-  warmup_steps, arm_steps = _WARMUP_STEPS.value, _ARM_STEPS.value
-  if _QUICK.value:
+  config, warmup_steps, arm_steps = args.config, args.warmup_steps, args.arm_steps
+  if args.quick:
     config, warmup_steps, arm_steps = quick(config), 2, 1
   warmup_steps = warmup_steps or config.phases.main.start
-  cli.main_with_clean_errors(lambda: ablate(config, _WORKDIR.value, warmup_steps, arm_steps,
-                                            _ARMS.value, vfi_configs.get_config("synthetic")))
+  return ablate(config, args.workdir, warmup_steps, arm_steps, args.arms,
+                vfi_configs.get_config("synthetic"))
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main)

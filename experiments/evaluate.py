@@ -55,18 +55,17 @@ from typing import Any, Dict, List, Optional, Sequence
 
 from absl import flags
 
+from mono_vifi_jax import cli
 from mono_vifi_jax.data.errors import DataError
 from mono_vifi_jax.evaluation import evaluators, metrics, protocols
 from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
 from mono_vifi_jax.evaluation.sources import SYNTHETIC_FRAMES, SYNTHETIC_SEQUENCES
 
 DATASETS = evaluators.BENCHMARKS
-HELP_ARGS = ("-h", "--help", "-help", "--helpshort", "--helpfull")
 
 
-def define_flags() -> flags.FlagValues:
-  """This script's flags, on a fresh ``FlagValues`` (so the script can be loaded twice)."""
-  fv = flags.FlagValues()
+def define_flags(fv: flags.FlagValues) -> None:
+  """The command line (``cli.parse_flags``)."""
   flags.DEFINE_string("weights", None, "pretrained_io directory (converted or trained).",
                       flag_values=fv)
   flags.DEFINE_string("vfi_weights", None, "Separate pretrained_io directory holding 'vfi'.",
@@ -114,32 +113,6 @@ def define_flags() -> flags.FlagValues:
   flags.register_validator(
       "dataset", lambda v: bool(v) and set(v) <= set(DATASETS) and len(set(v)) == len(v),
       message=f"name each dataset once, of {', '.join(DATASETS)}", flag_values=fv)
-  return fv
-
-
-def usage(fv: flags.FlagValues) -> str:
-  """``--help``: the module docstring and every flag."""
-  return f"{__doc__}\nFlags:\n{fv.get_help(prefix='  ', include_special_flags=False)}"
-
-
-def parse_flags(argv: Optional[Sequence[str]] = None) -> flags.FlagValues:
-  """Parses ``argv`` (without the program name; default ``sys.argv[1:]``).
-
-  ``--help`` prints ``usage`` and exits 0; a bad flag exits with one line.
-  """
-  argv = list(sys.argv[1:] if argv is None else argv)
-  fv = define_flags()
-  if any(a in HELP_ARGS for a in argv):
-    print(usage(fv))
-    raise SystemExit(0)
-  try:
-    rest = fv(["evaluate.py"] + argv)[1:]
-  except flags.Error as e:
-    raise SystemExit(f"error: {e} (--help lists the flags)") from None
-  if rest:
-    raise SystemExit(f"error: unexpected arguments {rest}; list values are comma-separated "
-                     "(e.g. --dataset kitti_eigen,kitti_benchmark)")
-  return fv
 
 
 def _assign(values: Optional[Sequence[str]], datasets: Sequence[str], what: str,
@@ -196,85 +169,69 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
   Args:
     argv: the command line without the program name (default ``sys.argv[1:]``).
   """
-  fv = parse_flags(argv)
-  datasets: List[str] = list(fv.dataset)
+  args = cli.parse_flags(define_flags, argv, __doc__)
+  datasets: List[str] = list(args.dataset)
   stores = [d for d in datasets if d != "synthetic"]
-  data_dirs = _assign(fv.data_dir, datasets, "data_dir", stores or ["synthetic"])
-  splits = _assign(fv.split, datasets, "split", [])
-  gt_files = _assign(fv.gt_file, datasets, "gt_file", [])
+  data_dirs = _assign(args.data_dir, datasets, "data_dir", stores or ["synthetic"])
+  splits = _assign(args.split, datasets, "split", [])
+  gt_files = _assign(args.gt_file, datasets, "gt_file", [])
   missing = [d for d in stores if d not in data_dirs]
   if missing:
     raise SystemExit(f"--data_dir is needed for {missing} (a frame store directory)")
-  if fv.camera_height is not None and not fv.camera_height > 0:
-    raise ValueError(f"--camera_height must be a height > 0 in metres, got {fv.camera_height}")
+  if args.camera_height is not None and not args.camera_height > 0:
+    raise ValueError(f"--camera_height must be a height > 0 in metres, got {args.camera_height}")
 
   # Check every data source before loading weights and compiling; the network
   # size is the predictor's.
-  synthetic = {"num_sequences": fv.synthetic_sequences, "num_frames": fv.synthetic_frames,
-               "seed_offset": fv.synthetic_seed_offset}
+  synthetic = {"num_sequences": args.synthetic_sequences, "num_frames": args.synthetic_frames,
+               "seed_offset": args.synthetic_seed_offset}
   evals = evaluators.build_evaluators(
       [(d, data_dirs.get(d)) for d in datasets], None, None, splits=splits, gt_files=gt_files,
       per_benchmark={"synthetic": synthetic} if "synthetic" in datasets else None,
-      max_images=fv.max_images, batch_size=fv.batch_size, scale=fv.scale,
-      align_corners=fv.align_corners, ratio_from=fv.ratio_from, camera_height=fv.camera_height,
+      max_images=args.max_images, batch_size=args.batch_size, scale=args.scale,
+      align_corners=args.align_corners, ratio_from=args.ratio_from, camera_height=args.camera_height,
       cache=False)
 
-  predictor = Predictor(fv.weights, model=fv.model, height=fv.height, width=fv.width,
-                        vfi_size=fv.vfi_size, vfi_weights=fv.vfi_weights,
-                        batch_size=fv.batch_size, post_process=fv.post_process)
+  predictor = Predictor(args.weights, model=args.model, height=args.height, width=args.width,
+                        vfi_size=args.vfi_size, vfi_weights=args.vfi_weights,
+                        batch_size=args.batch_size, post_process=args.post_process)
   h, w = predictor.height, predictor.width
-  print(f"-> Weights {fv.weights}: network {h}x{w}, model {fv.model}"
+  print(f"-> Weights {args.weights}: network {h}x{w}, model {args.model}"
         + (f", IFRNet-{predictor.vfi_size}" if predictor.vfi_size else ""))
-  if predictor.metadata.get("use_stereo") and fv.scale is None:
+  if predictor.metadata.get("use_stereo") and args.scale is None:
     print(f" Note: the weights were trained with stereo pairs; the official evaluation then "
           f"uses --scale {protocols.STEREO_SCALE_FACTOR} instead of median scaling")
-  print(" Post-process is used" if fv.post_process else " No post-process")
-  print(f" Fixed scale {fv.scale}" if fv.scale is not None else
+  print(" Post-process is used" if args.post_process else " No post-process")
+  print(f" Fixed scale {args.scale}" if args.scale is not None else
         " Mono evaluation - using median scaling")
   vis_dir = None
-  if fv.output:
-    os.makedirs(fv.output, exist_ok=True)
-    if fv.num_vis > 0:
-      vis_dir = os.path.join(fv.output, "vis")
+  if args.output:
+    os.makedirs(args.output, exist_ok=True)
+    if args.num_vis > 0:
+      vis_dir = os.path.join(args.output, "vis")
 
-  settings = fv.flag_values_dict()
+  settings = dict(vars(args))
   settings.update(height=h, width=w, vfi_size=predictor.vfi_size)
   results: Dict[str, Dict[str, Any]] = {}
   for dataset, evaluator in evals.items():
     start = time.time()
     print(evaluator.describe(h, w))
-    accs = evaluator.evaluate(predictor, num_vis=fv.num_vis, vis_dir=vis_dir)
+    accs = evaluator.evaluate(predictor, num_vis=args.num_vis, vis_dir=vis_dir)
     for key, acc in accs.items():
       name, model = evaluators.table_and_model(key)
       table = evaluators.table_of(acc)
       results.setdefault(name, {})[model] = table
-      _print_table(key, acc, table, results, fv.scale, fv.camera_height)
-      if fv.output:
+      _print_table(key, acc, table, results, args.scale, args.camera_height)
+      if args.output:
         metrics.dump_json(acc.to_json(),
-                          os.path.join(fv.output, f"{name.replace('/', '_')}_{model}.json"))
+                          os.path.join(args.output, f"{name.replace('/', '_')}_{model}.json"))
     print(f" {dataset}: {time.time() - start:.1f} s")
   summary = {"results": results, "settings": settings}
-  if fv.output:
-    metrics.dump_json(summary, os.path.join(fv.output, "results.json"))
-    print(f"-> Wrote {os.path.join(fv.output, 'results.json')}")
+  if args.output:
+    metrics.dump_json(summary, os.path.join(args.output, "results.json"))
+    print(f"-> Wrote {os.path.join(args.output, 'results.json')}")
   return summary
 
 
-def cli(argv: Optional[Sequence[str]] = None) -> int:
-  """``main`` with bad inputs reported as one ``error:`` line (exit status 2) instead of a
-  traceback."""
-  try:
-    main(argv)
-  except (CheckpointError, DataError, FileNotFoundError, ValueError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
-  except SystemExit as e:  # a bad command line (--help exits 0)
-    if not isinstance(e.code, str):
-      return e.code or 0
-    print(e.code if e.code.startswith("error: ") else f"error: {e.code}", file=sys.stderr)
-    return 2
-  return 0
-
-
 if __name__ == "__main__":
-  sys.exit(cli())
+  cli.run(main)

@@ -7,11 +7,13 @@ end to end in test_predict.py).
 
 import json
 
+from absl import flags
 import numpy as np
 import pytest
 from PIL import Image
 
 import experiment_scripts
+from mono_vifi_jax import cli
 from mono_vifi_jax.data import folder
 from mono_vifi_jax.data.errors import DataError
 from mono_vifi_jax.evaluation import evaluators, metrics, protocols, sources
@@ -255,7 +257,9 @@ def test_pictures(tmp_path):
 def test_help_lists_every_flag(capsys):
   script = experiment_scripts.load("evaluate")
   again = experiment_scripts.load("evaluate")  # a second copy defines its flags again
-  names = list(again.define_flags().flag_values_dict())
+  fv = flags.FlagValues()
+  again.define_flags(fv)
+  names = list(fv.flag_values_dict())
   assert names == [  # the argparse version's, in its order
       "weights", "vfi_weights", "dataset", "data_dir", "split", "gt_file", "model", "vfi_size",
       "height", "width", "batch_size", "post_process", "align_corners", "scale", "ratio_from",
@@ -272,16 +276,17 @@ def test_help_lists_every_flag(capsys):
 
 def test_flags_lists_and_errors(monkeypatch, tmp_path):
   script = experiment_scripts.load("evaluate")
-  fv = script.parse_flags(["--weights", "w", "--dataset", "kitti_eigen,folder", "--data_dir",
-                           "a,folder=b", "--noalign_corners", "--post_process"])
+  fv = cli.parse_flags(script.define_flags, ["--weights", "w", "--dataset", "kitti_eigen,folder",
+                                             "--data_dir", "a,folder=b", "--noalign_corners",
+                                             "--post_process"])
   assert fv.dataset == ["kitti_eigen", "folder"] and fv.data_dir == ["a", "folder=b"]
   assert not fv.align_corners and fv.post_process
-  with pytest.raises(SystemExit, match="unexpected arguments \\['kitti_benchmark'\\]; list values "
-                     "are comma-separated"):
+  with pytest.raises(cli.UsageError, match="got \\['kitti_benchmark'\\]; list flags take "
+                     "comma-separated values"):
     script.main(["--weights", "w", "--dataset", "kitti_eigen", "kitti_benchmark"])
-  with pytest.raises(SystemExit, match="--weights must have a value"):
+  with pytest.raises(cli.UsageError, match="--weights is required"):
     script.main([])
-  with pytest.raises(SystemExit, match="name each dataset once, of synthetic, kitti_eigen"):
+  with pytest.raises(cli.UsageError, match="name each dataset once, of synthetic, kitti_eigen"):
     script.main(["--weights", "w", "--dataset", "kitti"])
   with pytest.raises(SystemExit, match="--data_dir given for \\['folder'\\], which are not in "):
     script.main(["--weights", "w", "--data_dir", "folder=x"])
