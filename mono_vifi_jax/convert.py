@@ -31,8 +31,9 @@ plus the non-network entries the official trainers write (``height``,
 ``width``, ``use_stereo``, ``vfi_scale`` become metadata; ``epoch``,
 ``optimizer``, ... of resume files are ignored and listed in the summary).
 
-Depth backbones live in the ``BACKBONES`` registry (``register_backbone``):
-each names the template builders of its encoder, decoder and fusion module.
+Depth backbones are those of the one registry, ``models.backbones.BACKBONES``;
+``get_backbone`` gives the converter's view of each (the template builders of
+its encoder, decoder and fusion module, and the keys they skip).
 
 PyTorch is imported only inside ``load_torch_file``; the other functions take
 already-loaded dicts of tensors or arrays.
@@ -40,6 +41,7 @@ already-loaded dicts of tensors or arrays.
 
 import argparse
 import dataclasses
+import functools
 import math
 import os
 import pickle
@@ -118,10 +120,6 @@ class Backbone:
   fusion_ignore: Tuple[str, ...] = weights.DEFAULT_IGNORE
 
 
-# Lower-case names; the official ``--backbone`` spellings (``ResNet18``,
-# ``LiteMono``, ``DHRNet``) lower-case onto them. Filled from the model
-# registry (``models.backbones``) below; ``register_backbone`` adds more.
-BACKBONES: Dict[str, Backbone] = {}
 # The pose network is a ResNet18 in every official config, whatever the depth backbone.
 POSE_TEMPLATES = {"pose_encoder": (pose_encoder_template, pretrained.RESNET_IGNORE),
                   "pose": (pose_decoder_template, weights.DEFAULT_IGNORE)}
@@ -144,20 +142,19 @@ def _from_model_registry(name: str) -> Backbone:
                   encoder_ignore=b.encoder_ignore)
 
 
-def register_backbone(name: str, backbone: Backbone) -> None:
-  """Adds a depth backbone (e.g. ``litemono``, ``dhrnet``) to ``BACKBONES``."""
-  BACKBONES[name.lower()] = backbone
-
-
-for _name in model_backbones.BACKBONES:
-  BACKBONES[_name] = _from_model_registry(_name)
+@functools.lru_cache(maxsize=None)
+def _converter_of(name: str) -> Backbone:
+  return _from_model_registry(name)
 
 
 def get_backbone(name: str) -> Backbone:
+  """The converter's view of ``models.backbones``' entry ``name`` (case-insensitive): the
+  registry there is the only one."""
   key = name.lower()
-  if key not in BACKBONES:
-    raise ConversionError(f"unknown backbone {name!r}; known: {', '.join(sorted(BACKBONES))}")
-  return BACKBONES[key]
+  if key not in model_backbones.BACKBONES:
+    raise ConversionError(f"unknown backbone {name!r}; known: "
+                          f"{', '.join(sorted(model_backbones.BACKBONES))}")
+  return _converter_of(key)
 
 
 def _state_dict_keys(state_dict: Mapping[str, Any], ignore: Sequence[str]) -> set:
@@ -174,7 +171,8 @@ def _key_overlap(obj: Mapping[str, Any], height: int, width: int) -> Dict[str, f
   if not isinstance(encoder, Mapping):
     return {}
   out = {}
-  for name, spec in sorted(BACKBONES.items()):
+  for name in sorted(model_backbones.BACKBONES):
+    spec = get_backbone(name)
     try:
       template = spec.encoder(height, width)
     except ValueError:
@@ -189,7 +187,8 @@ def _key_overlap(obj: Mapping[str, Any], height: int, width: int) -> Dict[str, f
 
 def backbones_fitting(obj: Mapping[str, Any], height: int = DEFAULT_SIZE[0],
                       width: int = DEFAULT_SIZE[1]) -> List[str]:
-  """The ``BACKBONES`` whose depth encoder has exactly the keys of the checkpoint's
+  """The backbones (``models.backbones.BACKBONES``) whose depth encoder has exactly the keys of
+  the checkpoint's
   ``encoder`` (or ``encoder_mf``); empty when there is no encoder or none fits."""
   return [name for name, overlap in _key_overlap(obj, height, width).items() if overlap == 1.0]
 
@@ -349,7 +348,8 @@ def convert_depth_checkpoint(obj: Mapping[str, Any], backbone: str = "resnet18",
   Args:
     obj: the loaded file, ``{"encoder": state_dict, "depth": ..., "height": 192, ...}``;
       any subset of ``DEPTH_NETWORKS`` may be present.
-    backbone: a key of ``BACKBONES`` (case-insensitive, e.g. ``"ResNet18"``).
+    backbone: a key of ``models.backbones.BACKBONES`` (case-insensitive, e.g.
+      ``"ResNet18"``).
     height, width: input size, needed only where it fixes parameter shapes;
       defaults to the file's ``height``/``width``, else 192×640.
     source: the file's name, for messages.
@@ -565,7 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="depth: a Mono-ViFI depth checkpoint; vfi: an IFRNet checkpoint; "
                            "imagenet: torchvision resnet18 ImageNet weights")
   parser.add_argument("--output", required=True, help="directory to create (must not hold weights)")
-  parser.add_argument("--backbone", default=None, type=str.lower, choices=sorted(BACKBONES),
+  parser.add_argument("--backbone", default=None, type=str.lower,
+                      choices=sorted(model_backbones.BACKBONES),
                       help="depth backbone (official spellings such as ResNet18 work too); "
                            "default: the one the encoder's keys fit")
   parser.add_argument("--vfi_size", choices=VFI_SIZES,

@@ -21,7 +21,7 @@ from torch_modules import TDepthDecoder, TPoseDecoder, TResNet18, TResNetEncoder
 from torch_ref import max_rel_err, to_nchw, to_nhwc, torch
 
 from mono_vifi_jax import convert, pretrained_io, weights
-from mono_vifi_jax.models import ifrnet
+from mono_vifi_jax.models import backbones, ifrnet
 from mono_vifi_jax.models.depth_decoder import DepthDecoder
 from mono_vifi_jax.models.fusion import FusionModule
 from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder
@@ -258,17 +258,14 @@ def test_existing_output_is_refused(tmp_path, capsys, nets):
 
 
 def test_backbone_registry():
-  assert convert.get_backbone("ResNet18") is convert.BACKBONES["resnet18"]
+  """The converter reads the one registry of backbones (models.backbones)."""
+  assert convert.get_backbone("ResNet18") is convert.get_backbone("resnet18")
   with pytest.raises(convert.ConversionError, match="unknown backbone 'vgg'"):
     convert.get_backbone("vgg")
-  spec = convert.BACKBONES["resnet18"]
-  convert.register_backbone("Test_Net", spec)
-  try:
-    assert convert.get_backbone("test_net") is spec
-    assert "test_net" in convert.build_parser().parse_args(
-        ["x", "--kind", "depth", "--output", "o", "--backbone", "TEST_NET"]).backbone
-  finally:
-    del convert.BACKBONES["test_net"]
+  assert not hasattr(convert, "BACKBONES") and not hasattr(convert, "register_backbone")
+  for name in backbones.BACKBONES:
+    assert name in convert.build_parser().parse_args(
+        ["x", "--kind", "depth", "--output", "o", "--backbone", name.upper()]).backbone
 
 
 # ----------------------------------------------------------------------------- vfi
