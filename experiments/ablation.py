@@ -24,7 +24,8 @@ scored on the config's test split; the table (``ablation.md``, ``ablation.json``
 lists the warm-up too. Pictures: ``ablation.png`` (the first test frame's depth
 and error maps, one column per arm) and ``ablation_loss.png`` (each arm's
 target-t single-frame photometric term, the one term every arm optimises).
-Running again in the same workdir resumes or reuses each finished part.
+The built-in world is built once, in ``<workdir>/data``. Running again in the
+same workdir resumes or reuses each finished part.
 ``--quick`` is a smoke test on the tiny world at 32×64 with an untrained teacher.
 """
 
@@ -111,6 +112,14 @@ def arm_config(config, arm: str, warmup_steps: int, arm_steps: int, teacher_weig
   c.checkpoint_every = warmup_steps + arm_steps
   c.teacher.weights = teacher_weights  # the warm-up's teacher
   c.teacher.pretrain = False
+  return c
+
+
+def shared_data(config, workdir: str):
+  """``config`` reading the built-in world from one place for every run (built once)."""
+  c = config.copy_and_resolve_references()
+  if c.data.name == "synthetic" and not c.data.data_dir:
+    c.data.data_dir = os.path.join(os.path.abspath(workdir), "data")
   return c
 
 
@@ -202,6 +211,7 @@ def ablate(config, workdir: str, warmup_steps: int, arm_steps: int, arms, vfi_ba
   if warmup_steps <= 0 or arm_steps <= 0:
     raise ValueError(f"--warmup_steps={warmup_steps} and --arm_steps={arm_steps} must be > 0")
   workdir = os.path.abspath(workdir)
+  config = shared_data(config, workdir)
   warm_dir = os.path.join(workdir, WARMUP_DIR)
   warm = warmup_config(config, warmup_steps)
   print(f"== the shared warm-up: {warmup_steps} steps in {warm_dir}", flush=True)
