@@ -85,6 +85,8 @@ def test_quick_ablation_writes_its_table(tmp_path):
   assert saved["rows"][2]["multi"] is not None
   for name in ("ablation.md", "ablation.png", "ablation_loss.png"):
     assert (tmp_path / "ab" / name).exists(), name
-  # Each arm resumed from the warm-up's checkpoint: its log starts at step 3.
+  # Each arm resumed from the warm-up's checkpoint: its log holds step 3 only (the train
+  # row and the evaluation's).
   with open(tmp_path / "ab" / "fusion" / "metrics.jsonl") as f:
-    assert [json.loads(line)["step"] for line in f] == [3]
+    rows = [json.loads(line) for line in f]
+  assert {r["step"] for r in rows} == {3} and "loss" in rows[0]
