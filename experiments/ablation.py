@@ -67,6 +67,9 @@ def define_flags(fv: flags.FlagValues) -> None:
                        "phases.main.start).", flag_values=fv)
   flags.DEFINE_integer("arm_steps", 300, "Steps of every arm after the warm-up.", flag_values=fv)
   flags.DEFINE_list("arms", list(ARMS), f"Arms to train, of {', '.join(ARMS)}.", flag_values=fv)
+  flags.DEFINE_string("compilation_cache", cli.COMPILATION_CACHE_DIR, "Directory of compiled "
+                      "programs kept for the next run of the same program ('' : off; "
+                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
   flags.DEFINE_boolean("quick", False, "A smoke test: the tiny world at 32x64, an untrained "
                        "teacher, 2 warm-up steps and 1 step per arm.", flag_values=fv)
 
@@ -242,6 +245,8 @@ def main(argv=None):
   from absl import logging  # pylint: disable=import-outside-toplevel
   logging.set_verbosity(logging.WARNING)
   from configs import vfi as vfi_configs  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import xla_options  # pylint: disable=import-outside-toplevel
+  xla_options.use_compilation_cache(args.compilation_cache)
   config, warmup_steps, arm_steps = args.config, args.warmup_steps, args.arm_steps
   if args.quick:
     config, warmup_steps, arm_steps = quick(config), 2, 1

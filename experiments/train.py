@@ -38,6 +38,9 @@ def define_flags(fv: flags.FlagValues) -> None:
                        "as it is).", flag_values=fv)
   flags.DEFINE_string("coordinator", "", "host:port of process 0 (multi-host).", flag_values=fv)
   flags.DEFINE_integer("num_processes", 1, "Number of processes (multi-host).", flag_values=fv)
+  flags.DEFINE_string("compilation_cache", cli.COMPILATION_CACHE_DIR, "Directory of compiled "
+                      "programs kept for the next run of the same program ('' : off; "
+                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
   flags.DEFINE_integer("process_id", 0, "This process's index (multi-host).", flag_values=fv)
 
 
@@ -50,6 +53,8 @@ def main(argv=None):
   from absl import logging  # pylint: disable=import-outside-toplevel
   logging.set_verbosity(logging.WARNING)  # TFDS and JAX log every file at INFO
   import jax  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import xla_options  # pylint: disable=import-outside-toplevel
+  xla_options.use_compilation_cache(args.compilation_cache)
   if args.coordinator:
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
   from configs import vfi as vfi_configs  # pylint: disable=import-outside-toplevel

@@ -24,6 +24,9 @@ def define_flags(fv: flags.FlagValues) -> None:
                          lock_config=True)
   flags.DEFINE_string("workdir", None, "run directory (created; resumed if it exists)",
                       flag_values=fv)
+  flags.DEFINE_string("compilation_cache", cli.COMPILATION_CACHE_DIR, "Directory of compiled "
+                      "programs kept for the next run of the same program ('' : off; "
+                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
   flags.mark_flags_as_required(["config", "workdir"], flag_values=fv)
   # Orbax logs several INFO lines per checkpoint; the progress bar says enough.
   flags.DEFINE_integer("verbosity", -1, "absl logging: -1 warnings and errors, 0 also info, "
@@ -35,6 +38,8 @@ def main(argv=None):
   logging.use_absl_handler()
   logging.set_verbosity(args.verbosity)
   from mono_vifi_jax import vfi_training  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import xla_options  # pylint: disable=import-outside-toplevel
+  xla_options.use_compilation_cache(args.compilation_cache)
   vfi_training.train_vfi(args.config, args.workdir)
 
 

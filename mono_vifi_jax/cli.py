@@ -33,6 +33,10 @@ from absl import flags
 import ml_collections
 from ml_collections import config_flags
 
+# Where the training entry points keep compiled programs (``--compilation_cache``,
+# ``xla_options.use_compilation_cache``).
+COMPILATION_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "mono_vifi_jax", "xla")
+
 # The errors of bad input: raised with a message that names the file or value at fault.
 INPUT_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, FloatingPointError)
 

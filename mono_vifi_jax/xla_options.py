@@ -10,6 +10,10 @@ knows the option; GPU and TPU compiles are unchanged. The option changes which
 kernels run, not what is computed (results agree to float32 rounding).
 
 Set ``MONO_VIFI_XLA_DEFAULTS=0`` to compile with XLA's defaults instead.
+
+``use_compilation_cache`` keeps compiled programs on disk (JAX's persistent
+compilation cache), so that running a program again, a resumed run above all,
+loads it instead of compiling it.
 """
 
 import functools
@@ -20,6 +24,28 @@ import jax
 import jax.numpy as jnp
 
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+CACHE_MIN_COMPILE_SECS = 2.0  # programs that compile faster are not written
+
+
+def use_compilation_cache(path: Optional[str]) -> Optional[str]:
+  """Turns on JAX's persistent compilation cache in ``path`` (None or "": off; the entry
+  points' default is ``cli.COMPILATION_CACHE_DIR``).
+
+  An explicit ``JAX_COMPILATION_CACHE_DIR`` in the environment wins over
+  ``path``. The cache is keyed by the program, its compile options, the
+  backend and the jaxlib version, so a stale entry is never used; programs
+  that compile in under ``CACHE_MIN_COMPILE_SECS`` are not written.
+
+  Returns:
+    The directory in use, or None.
+  """
+  path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or path
+  if not path:
+    return None
+  os.makedirs(path, exist_ok=True)
+  jax.config.update("jax_compilation_cache_dir", path)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_SECS)
+  return path
 
 
 @functools.lru_cache(maxsize=None)

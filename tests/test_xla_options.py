@@ -1,10 +1,17 @@
 """``xla_options.jit``: the CPU compile options at top level, a plain jit when nested."""
 
+import os
+import pathlib
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mono_vifi_jax import xla_options
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_jit_works_at_top_level_and_inside_other_transformations():
@@ -61,3 +68,26 @@ def test_the_probe_gives_the_same_answer_under_a_trace():
   assert seen == [xla_options.compiler_options()]
   if jax.default_backend() == "cpu":
     assert seen == [xla_options.CPU_OPTIONS]
+
+
+def test_the_compilation_cache_keeps_a_compiled_program(tmp_path):
+  """use_compilation_cache: a program compiled in one process is written to the directory,
+  and the next process with the same program reads it instead of writing another."""
+  script = ("import sys, jax, jax.numpy as jnp\n"
+            "from mono_vifi_jax import xla_options\n"
+            "xla_options.CACHE_MIN_COMPILE_SECS = 0.0\n"
+            "print(xla_options.use_compilation_cache(sys.argv[1]))\n"
+            "f = xla_options.jit(lambda x: jnp.sin(x) @ x.T)\n"
+            "print(float(f(jnp.ones((8, 8))).sum()))\n")
+  env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+  cache = tmp_path / "cache"
+  outs = []
+  for _ in range(2):
+    proc = subprocess.run([sys.executable, "-c", script, str(cache)], env=env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=300, check=True)
+    outs.append(proc.stdout.split())
+    if len(outs) == 1:
+      first = sorted(p.name for p in cache.iterdir())
+  assert outs[0] == outs[1] and outs[0][0] == str(cache)
+  assert first and sorted(p.name for p in cache.iterdir()) == first  # read, not written again
+  assert xla_options.use_compilation_cache("") in (None, os.environ.get("JAX_COMPILATION_CACHE_DIR"))
