@@ -41,7 +41,7 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.variant = arg
 
-  # Data: a frame store (pipeline.open_split) and its splits.
+  # Data: a frame store (frame_store.open_split) and its splits.
   c.data = ml_collections.ConfigDict()
   c.data.name = "kitti"  # "kitti" | "cityscapes" | "folder" | "synthetic"
   c.data.data_dir = ""  # frame store directory; synthetic: where to build it

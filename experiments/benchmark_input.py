@@ -26,7 +26,7 @@ import time
 import numpy as np
 from PIL import Image
 
-from mono_vifi_jax.data import kitti, pipeline
+from mono_vifi_jax.data import batching, frame_store, kitti
 
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
 
@@ -73,11 +73,11 @@ def main():
     store = kitti.build_kitti(tmp / "raw", tmp / "store", {"train": split_file})
     t2 = time.perf_counter()
     print(f"wrote {args.frames} PNGs {nw}x{nh} in {t1 - t0:.1f}s, built the store in {t2 - t1:.1f}s")
-    split = pipeline.open_split(store, "train")
+    split = frame_store.open_split(store, "train")
     print(f"cpu cores: {os.cpu_count()}; input {args.width}x{args.height}; batch {args.batch}")
     for use_affine in (True, False):
       for workers in (int(w) for w in args.workers.split(",")):
-        with pipeline.TrainPipeline(split, height=args.height, width=args.width,
+        with batching.TrainPipeline(split, height=args.height, width=args.width,
                                     global_batch_size=args.batch, seed=0, num_workers=workers,
                                     prefetch=2, use_affine=use_affine) as p:
           it = p.iterate()

@@ -24,7 +24,7 @@ which are recorded rather than replaced: its module-level ``random`` becomes a
 recorder over a seeded ``random.Random`` (the colour and flip coins, the
 affine ratio, crop and angle), and each ``ColorJitter`` call records the
 image it was given and the order and factors it drew. Our
-``pipeline.sample_from_draws`` makes the sample from those draws. Each
+``samples.sample_from_draws`` makes the sample from those draws. Each
 ColorJitter draw is matched to the image it augmented by that image's pixels.
 
 The table lists, per key, the largest difference: in grey levels (1/255) for
@@ -54,7 +54,7 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 from PIL import Image
 
-from mono_vifi_jax.data import augment, cityscapes, kitti, pipeline, synthetic
+from mono_vifi_jax.data import augment, cityscapes, frame_store, kitti, samples, synthetic
 
 KITTI_DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
 KITTI_NATIVE = (375, 1242)           # (h, w) of KITTI's raw frames
@@ -158,7 +158,7 @@ def as_uint8(t) -> np.ndarray:
   return np.rint(np.asarray(t, np.float64).transpose(1, 2, 0) * 255.0).astype(np.uint8)
 
 
-def draws_from_record(rec: RecordingRandom, calls, item, use_affine: bool) -> pipeline.SampleDraws:
+def draws_from_record(rec: RecordingRandom, calls, item, use_affine: bool) -> samples.SampleDraws:
   """The official sample's draws as ``SampleDraws``.
 
   The ColorJitter draw of each augmented image is the call that was given that
@@ -182,9 +182,9 @@ def draws_from_record(rec: RecordingRandom, calls, item, use_affine: bool) -> pi
       jitters.append(hits[0])
   elif calls:
     raise AssertionError("ColorJitter ran although the colour coin said no")
-  return pipeline.SampleDraws(bool(color), bool(flip),
-                              np.asarray(u[2:6], np.float64) if use_affine else None,
-                              tuple(jitters))
+  return samples.SampleDraws(bool(color), bool(flip),
+                             np.asarray(u[2:6], np.float64) if use_affine else None,
+                             tuple(jitters))
 
 
 def official_as_ours(item, use_affine: bool) -> Dict[str, np.ndarray]:
@@ -314,7 +314,7 @@ def compare_samples(table: Table, dataset: str, official_ds, mono_dataset, split
     draws = draws_from_record(rec, calls, item, use_affine)
     counts["color_aug"] += int(draws.color_aug)
     counts["flip"] += int(draws.flip)
-    ours = pipeline.sample_from_draws(split, i, draws, height=height, width=width)
+    ours = samples.sample_from_draws(split, i, draws, height=height, width=width)
     for key, want in official_as_ours(item, use_affine).items():
       table.add(dataset, key, ours[key], want)
   return counts
@@ -330,7 +330,7 @@ def main(argv: Sequence[str] = None) -> int:
   parser.add_argument("--seed", type=int, default=0, help="world and draws")
   parser.add_argument("--no_affine", action="store_true", help="the loaders without the affine view")
   args = parser.parse_args(argv)
-  pipeline.check_size(args.height, args.width)
+  samples.check_size(args.height, args.width)
   repo = os.path.abspath(args.official_repo)
   shims: List[str] = []
   ds = import_official_datasets(repo, shims)
@@ -348,8 +348,8 @@ def main(argv: Sequence[str] = None) -> int:
           raw, lines, args.height, args.width, [0, -1, 1], 1, use_affine, is_train=True,
           img_ext=".png")
       counts["kitti"] = compare_samples(table, "kitti", official, ds.mono_dataset,
-                                        pipeline.open_split(store, "train"), len(lines), args.seed,
-                                        use_affine, args.height, args.width)
+                                        frame_store.open_split(store, "train"), len(lines),
+                                        args.seed, use_affine, args.height, args.width)
     if args.dataset in ("cityscapes", "both"):
       gap = cityscapes.FRAME_GAP
       raw, lines = write_cityscapes(os.path.join(tmp, "cs_raw"), args.samples + 2 * gap,
@@ -365,7 +365,7 @@ def main(argv: Sequence[str] = None) -> int:
           dump, lines, args.height, args.width, [0, -1, 1], 1, use_affine, is_train=True,
           img_ext=".png")
       counts["cityscapes"] = compare_samples(
-          table, "cityscapes", official, ds.mono_dataset, pipeline.open_split(store, "train"),
+          table, "cityscapes", official, ds.mono_dataset, frame_store.open_split(store, "train"),
           len(lines), args.seed + 1, use_affine, args.height, args.width)
   for s in shims:
     print(f"shim: {s}")

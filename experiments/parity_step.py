@@ -71,17 +71,17 @@ DEPTH_NETS = mono_vifi.TRAINED  # the official checkpoint's trained networks
 def our_batch(kind: str, height: int, width: int, batch_size: int, seed: int):
   """A flat training batch (numpy) of our pipeline, or the fake random one."""
   # pylint: disable=import-outside-toplevel
-  from mono_vifi_jax.data import fake, pipeline, synthetic_tfds
+  from mono_vifi_jax.data import batching, fake, frame_store, samples, synthetic_tfds
   if kind == "random":
     return fake.random_batch(height, width, batch_size, seed)
   with tempfile.TemporaryDirectory() as tmp:
-    split = pipeline.open_split(synthetic_tfds.prepare(tmp, "tiny").data_dir, "train")
+    split = frame_store.open_split(synthetic_tfds.prepare(tmp, "tiny").data_dir, "train")
     if len(split) < batch_size:
       raise SystemExit(f"error: the tiny synthetic split has {len(split)} triplets, fewer than "
                        f"--batch {batch_size}")
-    samples = [pipeline.train_sample(split, t, seed=seed, epoch=0, height=height, width=width)
-               for t in range(batch_size)]
-    return pipeline.collate(samples)
+    items = [samples.train_sample(split, t, seed=seed, epoch=0, height=height, width=width)
+             for t in range(batch_size)]
+    return batching.collate(items)
 
 
 def official_inputs(batch):

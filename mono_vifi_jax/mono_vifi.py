@@ -5,7 +5,7 @@ pure function of the parameters, so ``jax.grad`` of it and everything around
 it compile into one XLA program. ``monocular_losses`` is the plain monocular
 (monodepth2) objective on the real target alone, used to warm up networks
 trained from scratch (a ``monocular`` phase, ``config.phases``; not official). The batch is a flat dict (see
-``mono_vifi_jax.data.pipeline`` for how it is produced):
+``mono_vifi_jax.data.samples`` for how it is produced):
 
 =====================  ====================  ==========================================
 key                    shape, dtype          meaning

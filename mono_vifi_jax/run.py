@@ -25,7 +25,7 @@ import numpy as np
 
 from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import metric_writer, pretrained_io, trainer, visualize
-from mono_vifi_jax.data import pipeline as data_pipeline
+from mono_vifi_jax.data import batching, frame_store, samples
 from mono_vifi_jax.evaluation import evaluators as evaluators_lib
 from mono_vifi_jax.evaluation import metrics as metrics_lib
 from mono_vifi_jax.evaluation import predictor as predictor_lib
@@ -75,7 +75,7 @@ def teacher_config(config: ml_collections.ConfigDict, workdir: str,
       vfi_config.data.data_dir = config.data.store_dir
       vfi_config.data.train_split = config.data.train_split
       # The teacher's PSNR evaluation needs a held-out split; a store without one skips it.
-      if vfi_config.data.eval_split not in data_pipeline.store_splits(config.data.store_dir):
+      if vfi_config.data.eval_split not in frame_store.store_splits(config.data.store_dir):
         vfi_config.data.eval_split = ""
   config = ml_collections.ConfigDict(config.to_dict())
   config.teacher.weights = os.path.join(workdir, VFI_DIR, vfi_training.WEIGHTS_DIR)
@@ -102,7 +102,7 @@ def check_workdir(config: ml_collections.ConfigDict, workdir: str,
   """Refuses (``ValueError``) a network size that is not a multiple of 32, and a
   config that the workdir's run, or its teacher's, would refuse on resume, before
   anything is written."""
-  data_pipeline.check_size(config.data.height, config.data.width)
+  samples.check_size(config.data.height, config.data.width)
   config, vfi_config = teacher_config(config, workdir, vfi_base)
   ckpt_lib.config_changes(workdir, config.to_dict())
   if vfi_config is not None:
@@ -151,7 +151,7 @@ class TestSetEvaluator:
   """
 
   def __init__(self, config, workdir: str, protocol: Optional[str] = None,
-               split: Optional[data_pipeline.FrameSplit] = None):
+               split: Optional[frame_store.FrameSplit] = None):
     """Reads the test split (``config.data.test_split``, or ``split`` when already open)."""
     self.config = config
     if split is None:
@@ -160,7 +160,7 @@ class TestSetEvaluator:
       raise ValueError(f"the test split of {config.data.name!r} has no ground-truth depth")
     self.protocol = protocol or ("synthetic" if config.data.name == "synthetic" else "folder")
     frames, gts = [], []
-    for batch in data_pipeline.eval_batches(
+    for batch in batching.eval_batches(
         split,
         height=config.data.height,
         width=config.data.width,
@@ -195,13 +195,13 @@ def test_set_evaluator(config, workdir: str) -> Optional[TestSetEvaluator]:
   name = config.data.name
   if name == "folder":
     store, split = config.data.store_dir, config.data.test_split
-    if split not in data_pipeline.store_splits(store):
+    if split not in frame_store.store_splits(store):
       print(
           f"{store}: no {split!r} split, so the run ends without an evaluation (build the store "
           f"with --split train=SEQ,... --split {split}=SEQ,... to hold sequences out)",
           flush=True)
       return None
-    opened = data_pipeline.open_split(store, split)
+    opened = frame_store.open_split(store, split)
     if opened.depth_shape is None:
       print(f"{store}: the {split!r} split has no depth, so the run ends without an evaluation",
             flush=True)

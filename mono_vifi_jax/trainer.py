@@ -24,7 +24,7 @@ import numpy as np
 from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import metric_writer, mono_vifi, pretrained_io
 from mono_vifi_jax import train_step as ts
-from mono_vifi_jax.data import pipeline as data_pipeline
+from mono_vifi_jax.data import batching, frame_store
 from mono_vifi_jax.models import pose as pose_lib
 
 
@@ -40,12 +40,12 @@ def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
     from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
     root = ds.data_dir or os.path.join(workdir, "data")
     builder = synthetic_tfds.prepare(root, ds.synthetic_config)
-    return data_pipeline.open_split(builder.data_dir, split)
+    return frame_store.open_split(builder.data_dir, split)
   if not ds.store_dir:
     raise ValueError(
         f"config.data.store_dir is empty for dataset {ds.name!r}: build the store once "
         "with `python experiments/build_dataset.py` and pass its directory")
-  return data_pipeline.open_split(ds.store_dir, split)
+  return frame_store.open_split(ds.store_dir, split)
 
 
 def _global_batch(local: Dict[str, np.ndarray], sharding) -> Dict[str, jax.Array]:
@@ -261,7 +261,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
 
   # Data.
   split = open_dataset(config, workdir, config.data.train_split)
-  pipe = data_pipeline.TrainPipeline(
+  pipe = batching.TrainPipeline(
       split,
       height=config.data.height,
       width=config.data.width,

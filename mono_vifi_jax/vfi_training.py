@@ -11,7 +11,7 @@ weight decay 1e-2 on every parameter), a cosine learning rate from 1e-4 to
 (``CosineAnnealingLR``), and ``clip_grad_norm_(5)`` before every update.
 
 Data (docs/conventions.md §5): each sample is a (prev, centre, next) triplet of a
-``pipeline.FrameSplit``; every frame is resized with OpenCV ``INTER_LINEAR`` to
+``frame_store.FrameSplit``; every frame is resized with OpenCV ``INTER_LINEAR`` to
 the configured ``height × width``, then, on the host in NumPy and in this
 order: a random ``crop_height × crop_width`` crop (the same window for the
 three frames), an RGB↔BGR swap (p = 0.5), a vertical flip (p = 0.3), a
@@ -45,7 +45,7 @@ import numpy as np
 import optax
 
 from mono_vifi_jax import checkpoint, metric_writer, pretrained_io, vfi_losses, xla_options
-from mono_vifi_jax.data import pipeline, synthetic
+from mono_vifi_jax.data import frame_store, synthetic
 from mono_vifi_jax.models import ifrnet
 
 Array = jax.Array
@@ -228,7 +228,7 @@ class TripletReader:
     cache: keep resized frames in memory (for small stores: decodes each PNG once).
   """
 
-  def __init__(self, split: pipeline.FrameSplit, height: int, width: int, cache: bool = False):
+  def __init__(self, split: frame_store.FrameSplit, height: int, width: int, cache: bool = False):
     self.split = split
     self.height, self.width = int(height), int(width)
     self._cache = {} if cache else None
@@ -562,7 +562,8 @@ def load_init_params(path: str, size: str) -> Any:
   return params
 
 
-def open_splits(config, workdir: str) -> Tuple[pipeline.FrameSplit, Optional[pipeline.FrameSplit]]:
+def open_splits(config,
+                workdir: str) -> Tuple[frame_store.FrameSplit, Optional[frame_store.FrameSplit]]:
   """(train split, eval split or None) of the configured frame store.
 
   ``dataset="synthetic"`` builds (once) the synthetic world store
@@ -582,9 +583,9 @@ def open_splits(config, workdir: str) -> Tuple[pipeline.FrameSplit, Optional[pip
           f"data.name={config.data.name!r} needs --config.data.data_dir=<frame store directory> "
           "(the directory experiments/build_dataset.py printed)")
     store = config.data.data_dir
-  train = pipeline.open_split(store, config.data.train_split)
-  evaluation = pipeline.open_split(store,
-                                   config.data.eval_split) if config.data.eval_split else None
+  train = frame_store.open_split(store, config.data.train_split)
+  evaluation = frame_store.open_split(store,
+                                      config.data.eval_split) if config.data.eval_split else None
   return train, evaluation
 
 

@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mono_vifi_jax import affine, mono_vifi
+from mono_vifi_jax import mono_vifi
+from mono_vifi_jax.data import affine_params
 
 B, H, W = 2, 64, 64
 VFI_SIZE = "small"
@@ -113,8 +114,8 @@ def batch(seed: int = BATCH_SEED):
   k3[0] *= W
   k3[1] *= H
   k3 = np.broadcast_to(k3, (B, 3, 3)).astype(np.float32).copy()
-  params = affine.sample_affine_params(rng, B, H, W)
-  entries = affine.host_affine_entries(params, k3, H, W)
+  params = affine_params.sample_affine_params(rng, B, H, W)
+  entries = affine_params.host_affine_entries(params, k3, H, W)
   # Stand-ins for the affine views r_k (the pipeline renders them with PIL from
   # the native frames): another short smooth sequence. Real views have black,
   # masked-out corners where target, sources and reprojections are all exactly

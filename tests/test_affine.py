@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mono_vifi_jax import affine, warp
+from mono_vifi_jax import affine, box_resize, warp
+from mono_vifi_jax.data import affine_params
 from torch_ref import F, to_nchw, to_nhwc, torch
 
 H, W = 32, 96
@@ -25,7 +26,7 @@ def _pixel_k(batch):
 
 
 def _params(seed, batch=3, height=H, width=W):
-  return affine.sample_affine_params(np.random.default_rng(seed), batch, height, width)
+  return affine_params.sample_affine_params(np.random.default_rng(seed), batch, height, width)
 
 
 # ---------------------------------------------------------------------------
@@ -108,7 +109,7 @@ def test_params_replay_the_reference_python_random_stream():
     box = [round(w0 / ratio), round(h0 / ratio), round(W / ratio), round(H / ratio)]
     ref.append((ratio, hr, wr, w0, h0, angle, box))
   u = np.array([[rng.random() for _ in range(4)] for _ in range(batch)])
-  p = affine.affine_params_from_uniforms(u, H, W)
+  p = affine_params.affine_params_from_uniforms(u, H, W)
   for b, (ratio, hr, wr, w0, h0, angle, box) in enumerate(ref):
     assert p["ratio"][b] == ratio and p["angle"][b] == angle  # bit-exact float64
     assert (p["hr"][b], p["wr"][b], p["w0"][b], p["h0"][b]) == (hr, wr, w0, h0)
@@ -118,11 +119,11 @@ def test_params_replay_the_reference_python_random_stream():
 def test_box_rounding_is_half_to_even():
   # ratio 1.25, W = 90: W/ratio = 72 exactly; w0 = 5 -> 4.0; w0/ratio = 2.5 -> 2 (not 3).
   u = np.array([[0.0625, 5.5 / 22, 0.0, 0.5]])  # ratio = 1.2 + 0.8·0.0625 = 1.25
-  p = affine.affine_params_from_uniforms(u, 40, 90)
+  p = affine_params.affine_params_from_uniforms(u, 40, 90)
   assert p["ratio"][0] == 1.25 and p["wr"][0] == 112 and p["w0"][0] == 5
   assert p["box"][0].tolist() == [round(5 / 1.25), 0, 72, 32] == [4, 0, 72, 32]
   u = np.array([[0.0625, 2.5 / 22, 0.0, 0.5]])  # w0 = 2 -> 1.6 -> 2
-  assert affine.affine_params_from_uniforms(u, 40, 90)["box"][0, 0] == 2
+  assert affine_params.affine_params_from_uniforms(u, 40, 90)["box"][0, 0] == 2
 
 
 def test_sampling_is_deterministic_and_in_range():
@@ -131,8 +132,8 @@ def test_sampling_is_deterministic_and_in_range():
     np.testing.assert_array_equal(a[k], b[k])
   assert not np.array_equal(a["angle"], _params(4, batch=64)["angle"])
   key = jax.random.PRNGKey(0)
-  ka = affine.sample_affine_params(key, 64, H, W)
-  kb = affine.sample_affine_params(key, 64, H, W)
+  ka = affine_params.sample_affine_params(key, 64, H, W)
+  kb = affine_params.sample_affine_params(key, 64, H, W)
   for k in ka:
     np.testing.assert_array_equal(ka[k], kb[k])
   for p in (a, ka):
@@ -155,7 +156,8 @@ def test_rectification_matches_reference_float32_arithmetic():
   n = 64
   p = _params(11, batch=n)
   k = _pixel_k(n)
-  rc = affine.rectification_matrix(k, p["ratio"], p["angle"], p["w0"], p["h0"], p["wr"], p["hr"])
+  rc = affine_params.rectification_matrix(k, p["ratio"], p["angle"], p["w0"], p["h0"], p["wr"],
+                                          p["hr"])
   assert rc.dtype == np.float32 and rc.shape == (n, 3, 3)
   for b in range(n):
     ratio, angle = float(p["ratio"][b]), float(p["angle"][b])
@@ -178,7 +180,7 @@ def test_matmul32_sums_in_order_without_fma():
   a = np.array([[1.0, 2.0 ** -24, -1.0]], np.float32)
   b = np.array([[1.0], [1.0], [1.0 + 2.0 ** -23]], np.float32)
   # In order: 1 + 2^-24 rounds to 1 (ties to even), then 1 - (1 + 2^-23) = -2^-23.
-  np.testing.assert_array_equal(affine._matmul32(a, b), [[-(2.0 ** -23)]])
+  np.testing.assert_array_equal(affine_params._matmul32(a, b), [[-(2.0 ** -23)]])
   rng = np.random.default_rng(0)
   x = rng.normal(size=(50, 3, 3)).astype(np.float32)
   y = rng.normal(size=(50, 3, 3)).astype(np.float32)
@@ -189,14 +191,14 @@ def test_matmul32_sums_in_order_without_fma():
       for kk in range(3):
         acc = np.float32(acc + np.float32(x[:, i, kk] * y[:, kk, j]))
       want[:, i, j] = acc
-  np.testing.assert_array_equal(affine._matmul32(x, y), want)
+  np.testing.assert_array_equal(affine_params._matmul32(x, y), want)
 
 
 def test_rectification_geometric_meaning(rng):
   p = _params(5, batch=4)
   k = _pixel_k(4).astype(np.float64)
-  rc = affine.rectification_matrix(k, p["ratio"], p["angle"], p["w0"], p["h0"], p["wr"],
-                                   p["hr"]).astype(np.float64)
+  rc = affine_params.rectification_matrix(k, p["ratio"], p["angle"], p["w0"], p["h0"], p["wr"],
+                                          p["hr"]).astype(np.float64)
   n = 50
   uv = np.stack([rng.uniform(0, W, n), rng.uniform(0, H, n), np.ones(n)], -1)
   z = rng.uniform(1.0, 80.0, n)
@@ -222,8 +224,8 @@ def test_rectification_direction_matches_pil_rotation():
   k = _pixel_k(1)[0].astype(np.float64)
 
   def rc_pixel(deg, uv):
-    rc = affine.rectification_matrix(k, p["ratio"], np.array([deg]), p["w0"], p["h0"], p["wr"],
-                                     p["hr"])[0].astype(np.float64)
+    rc = affine_params.rectification_matrix(k, p["ratio"], np.array([deg]), p["w0"], p["h0"],
+                                            p["wr"], p["hr"])[0].astype(np.float64)
     q = k @ rc @ np.linalg.inv(k) @ np.array([uv[0], uv[1], 1.0])
     return q[:2] / q[2]
 
@@ -248,7 +250,7 @@ def test_rectification_direction_matches_pil_rotation():
 
 
 def test_rectify_pose_identity_and_conjugation(rng):
-  rc = affine.rectification_matrix(_pixel_k(2), *(_params(2, batch=2)[n] for n in (
+  rc = affine_params.rectification_matrix(_pixel_k(2), *(_params(2, batch=2)[n] for n in (
       "ratio", "angle", "w0", "h0", "wr", "hr")))
   eye = np.broadcast_to(np.eye(4, dtype=np.float32), (2, 4, 4))
   out = np.asarray(affine.rectify_pose(eye, rc))
@@ -287,7 +289,7 @@ def test_rotations_match_torchvision_reconstruction(rng):
   np.testing.assert_allclose(warp.rotate(img, angles.astype(np.float32)), ref, atol=1e-4)
   # The host version follows torchvision's arithmetic: bit-exact where PyTorch's
   # kernel takes the FMA path it emulates, ~1e-5 apart on CPUs where it does not.
-  np.testing.assert_allclose(affine._tv_rotate_np(img, angles), ref, atol=3e-5)
+  np.testing.assert_allclose(affine_params._tv_rotate_np(img, angles), ref, atol=3e-5)
 
 
 def test_rotation_matches_pil_on_float_images(rng):
@@ -316,9 +318,9 @@ def test_crop_resize_gather_equals_crop_then_interpolate(rng):
     ref.append(F.interpolate(to_nchw(img[b:b + 1, y0:y0 + h, x0:x0 + w]), [H, W],
                              mode="bilinear", align_corners=False))
   ref = to_nhwc(torch.cat(ref))
-  out = jax.jit(lambda x, bx: affine._crop_resize(jnp, x, bx))(img, boxes.astype(np.int32))
+  out = jax.jit(lambda x, bx: box_resize.crop_resize(jnp, x, bx))(img, boxes.astype(np.int32))
   np.testing.assert_allclose(out, ref, atol=1e-6)
-  np.testing.assert_allclose(affine._crop_resize(np, img, boxes), ref, atol=1e-6)
+  np.testing.assert_allclose(box_resize.crop_resize(np, img, boxes), ref, atol=1e-6)
 
 
 def test_affine_image_matches_per_sample_torch_loop(rng):
@@ -374,10 +376,10 @@ def _mask_rec_pil(angle, w0, h0, wr, hr, height, width):
 
 @pytest.mark.parametrize("height,width", [(32, 96), (24, 40), (17, 33), (64, 64)])
 def test_mask_rec_matches_pil(height, width):
-  p = affine.sample_affine_params(np.random.default_rng(height * width), 24, height, width)
+  p = affine_params.sample_affine_params(np.random.default_rng(height * width), 24, height, width)
   # Add edge cases: zero, the extremes, tiny, and an out-of-range angle.
   p["angle"][:6] = [0.0, 5.0, -5.0, 1e-9, -1e-7, 30.0]
-  ours = affine.valid_mask_rec(p["angle"], p["w0"], p["h0"], p["wr"], p["hr"], height, width)
+  ours = affine_params.valid_mask_rec(p["angle"], p["w0"], p["h0"], p["wr"], p["hr"], height, width)
   assert ours.shape == (24, height, width, 1) and ours.dtype == np.float32
   ref = np.stack([_mask_rec_pil(p["angle"][b], p["w0"][b], p["h0"][b], p["wr"][b], p["hr"][b],
                                 height, width) for b in range(24)])
@@ -388,8 +390,8 @@ def test_mask_rec_matches_pil(height, width):
 def test_mask_cons_matches_torch():
   p = _params(31, batch=6)
   p["angle"][0] = 0.0
-  mask_rec = affine.valid_mask_rec(p["angle"], p["w0"], p["h0"], p["wr"], p["hr"], H, W)
-  ours = affine.valid_mask_cons(mask_rec, p["angle"], p["box"])
+  mask_rec = affine_params.valid_mask_rec(p["angle"], p["w0"], p["h0"], p["wr"], p["hr"], H, W)
+  ours = affine_params.valid_mask_cons(mask_rec, p["angle"], p["box"])
   for b in range(6):
     x0, y0, w, h = (int(v) for v in p["box"][b])
     small = F.interpolate(to_nchw(mask_rec[b:b + 1]), [h, w], mode="bilinear", align_corners=False)
@@ -403,7 +405,7 @@ def test_mask_cons_matches_torch():
 
 def test_host_affine_entries_shapes():
   p = _params(41, batch=2)
-  e = affine.host_affine_entries(p, K_NORM * np.array([[W], [H], [1]], np.float32), H, W)
+  e = affine_params.host_affine_entries(p, K_NORM * np.array([[W], [H], [1]], np.float32), H, W)
   assert e["Rc"].shape == (2, 3, 3) and e["Rc"].dtype == np.float32
   assert e["ratio"].dtype == np.float32 and e["angle"].dtype == np.float32
   assert e["box"].dtype == np.int32 and e["box"].shape == (2, 4)
@@ -416,8 +418,8 @@ def test_host_affine_entries_shapes():
 
 def _sadc_inputs(rng, seed=51, batch=3):
   p = _params(seed, batch=batch)
-  mask_rec = affine.valid_mask_rec(p["angle"], p["w0"], p["h0"], p["wr"], p["hr"], H, W)
-  cons = affine.valid_mask_cons(mask_rec, p["angle"], p["box"])
+  mask_rec = affine_params.valid_mask_rec(p["angle"], p["w0"], p["h0"], p["wr"], p["hr"], H, W)
+  cons = affine_params.valid_mask_cons(mask_rec, p["angle"], p["box"])
   d = [rng.uniform(1, 60, (batch, H, W, 1)).astype(np.float32) for _ in range(3)]
   return p, cons, d
 
@@ -479,11 +481,11 @@ def test_rectified_pose_explains_the_affine_view_of_the_synthetic_world():
                      motion, static)
   rng = np.random.default_rng(0)
   for _ in range(3):
-    params = affine.sample_affine_params(rng, 1, h, w)
+    params = affine_params.sample_affine_params(rng, 1, h, w)
     p = {k: v[0] for k, v in params.items()}
     views = [to_float(augment.affine_view(Image.fromarray(f["image"]), p["wr"], p["hr"], p["angle"],
                                           p["w0"], p["h0"], w, h)) for f in native]
-    e = affine.host_affine_entries(params, k3[None], h, w)
+    e = affine_params.host_affine_entries(params, k3[None], h, w)
     angle, box = jnp.asarray(e["angle"]), jnp.asarray(e["box"])
     depth_a = np.asarray(affine.affine_image(jnp.asarray(small[1]["depth"])[None, ..., None],
                                              angle, box))[0, ..., 0] / e["ratio"][0]

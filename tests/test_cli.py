@@ -149,11 +149,11 @@ def test_a_folder_store_gets_a_teacher(tmp_path):
   # No test split: the depth run will end without an evaluation, and says why.
   assert run.test_set_evaluator(c, str(tmp_path / "run")) is None
   # An opened split with depth is read as it is (the store is not opened again).
-  from mono_vifi_jax.data import pipeline  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel
   k = np.array([[0.5, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]], np.float32)
   source = [{"image": rng.integers(0, 256, (24, 40, 3), dtype=np.uint8), "K": k,
              "depth": np.full((24, 40), 5.0, np.float32), "sequence": b"s",
              "frame_index": np.int64(i)} for i in range(4)]
-  held_out = pipeline.FrameSplit(source, np.array([(0, 1, 2), (1, 2, 3)]), "test", (24, 40))
+  held_out = frame_store.FrameSplit(source, np.array([(0, 1, 2), (1, 2, 3)]), "test", (24, 40))
   evaluator = run.TestSetEvaluator(c, str(tmp_path / "run"), split=held_out)
   assert evaluator.frames.shape == (2, 3, 64, 96, 3) and len(evaluator.gts) == 2

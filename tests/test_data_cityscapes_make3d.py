@@ -8,7 +8,7 @@ import pytest
 from PIL import Image, ImageFile
 from scipy.io import savemat
 
-from mono_vifi_jax.data import cityscapes, make3d, pipeline
+from mono_vifi_jax.data import batching, cityscapes, frame_store, make3d
 from mono_vifi_jax.data.errors import DataError
 
 RAW_W, RAW_H = 128, 64          # raw Cityscapes frames (really 2048x1024)
@@ -50,7 +50,7 @@ def test_cityscapes_train_preprocessing(tmp_path, city):
   store = cityscapes.build_cityscapes(city, tmp_path / "store", train_files=split,
                                       train_size=TRAIN_SIZE)
   assert _listing(city) == before  # nothing written into the user's data
-  sp = pipeline.open_split(store, "train")
+  sp = frame_store.open_split(store, "train")
   assert len(sp.source) == 3 and sp.triplets.tolist() == [[0, 1, 2]]
   for fi, frame in zip(sp.triplets[0], (17, 19, 21)):
     ex = sp.source[int(fi)]
@@ -64,7 +64,7 @@ def test_cityscapes_train_preprocessing(tmp_path, city):
   # collect_train finds the same single sample (only 19 has both ±2 neighbours).
   store2 = cityscapes.build_cityscapes(city, tmp_path / "store2", collect_train=True,
                                        train_size=TRAIN_SIZE)
-  sp2 = pipeline.open_split(store2, "train")
+  sp2 = frame_store.open_split(store2, "train")
   assert sp2.triplets.tolist() == [[0, 1, 2]]
   np.testing.assert_array_equal(sp2.source[1]["image"], sp.source[1]["image"])
 
@@ -78,7 +78,7 @@ def test_cityscapes_test_split_and_gt(tmp_path, city):
   for i, g in enumerate(gts):
     np.save(gt_dir / f"{i:03d}_depth.npy", g)
   store = cityscapes.build_cityscapes(city, tmp_path / "store", test_files=split, gt_depth_dir=gt_dir)
-  sp = pipeline.open_split(store, "test")
+  sp = frame_store.open_split(store, "test")
   assert sp.depth_shape == [RAW_H, RAW_W]
   c0 = sp.triplets[0]
   assert [int(sp.source[int(i)]["frame_index"]) for i in c0] == [17, 19, 21]
@@ -89,7 +89,7 @@ def test_cityscapes_test_split_and_gt(tmp_path, city):
   np.testing.assert_allclose(ex["K"], [[140.5 / 128, 0, 63.3 / 128], [0, 141.25 / 48, 30.9 / 48],
                                        [0, 0, 1]], rtol=1e-6)
   np.testing.assert_array_equal(ex["depth"], gts[0])
-  b = next(pipeline.eval_batches(sp, height=32, width=96, global_batch_size=2))
+  b = next(batching.eval_batches(sp, height=32, width=96, global_batch_size=2))
   np.testing.assert_array_equal(b["depth"], np.stack(gts))
 
 
@@ -143,7 +143,7 @@ def test_make3d(tmp_path):
   before = _listing(root)
   store = make3d.build_make3d(root, tmp_path / "store", test_files=lst, crop_box=BOX)
   assert _listing(root) == before
-  sp = pipeline.open_split(store, "test")
+  sp = frame_store.open_split(store, "test")
   assert sp.triplets.tolist() == [[0, 0, 0], [1, 1, 1]] and sp.depth_shape == [21, 305]
   for i, name in enumerate(names[::-1]):
     ex = sp.source[i]
@@ -151,7 +151,7 @@ def test_make3d(tmp_path):
     np.testing.assert_array_equal(ex["image"], np.asarray(want))
     np.testing.assert_array_equal(ex["depth"], grids[name][17:38, :, 3].astype(np.float32))
     assert np.isnan(ex["K"]).all()
-  b = next(pipeline.eval_batches(sp, height=32, width=64, global_batch_size=2))
+  b = next(batching.eval_batches(sp, height=32, width=64, global_batch_size=2))
   assert b["depth"].shape == (2, 21, 305) and b["frames"].shape == (2, 3, 32, 64, 3)
 
 
@@ -164,7 +164,7 @@ def test_make3d_truncated_and_bad_input(tmp_path):
   jpg.write_bytes(data[:len(data) // 2])
   # Truncated JPEGs decode as far as they go, as the official loader allows.
   store = make3d.build_make3d(root, tmp_path / "store", crop_box=BOX)
-  assert len(pipeline.open_split(store, "test")) == 2
+  assert len(frame_store.open_split(store, "test")) == 2
   assert not ImageFile.LOAD_TRUNCATED_IMAGES  # PIL's global flag is restored
   with pytest.raises(DataError, match="img-b.jpg: cannot read the image"):
     make3d.build_make3d(root, tmp_path / "store2", crop_box=BOX, allow_truncated=False)

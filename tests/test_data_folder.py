@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mono_vifi_jax.data import folder, pipeline
+from mono_vifi_jax.data import batching, folder, frame_store
 from mono_vifi_jax.data.errors import DataError
 
 NH, NW = 24, 40
@@ -44,7 +44,7 @@ def test_build_read_and_triplets(tmp_path):
   before = _listing(root)
   store = folder.build_folder(root, tmp_path / "store")
   assert _listing(root) == before
-  sp = pipeline.open_split(store, "train")
+  sp = frame_store.open_split(store, "train")
   assert len(sp.source) == 9 and len(sp) == 3 + 2 and sp.depth_shape == [NH, NW]
   K_norm = np.array(K_PIX, np.float32) / np.array([[NW], [NH], [1]], np.float32)
   for t, (seq, mid) in enumerate([("a", 1), ("a", 2), ("a", 3), ("b", 1), ("b", 2)]):
@@ -57,7 +57,7 @@ def test_build_read_and_triplets(tmp_path):
       np.testing.assert_array_equal(ex["image"], want)
       np.testing.assert_array_equal(ex["K"], K_norm)
       np.testing.assert_array_equal(ex["depth"], np.load(root / seq / "depth" / f"f{mid + o:03d}.npy"))
-  with pipeline.TrainPipeline(sp, height=32, width=64, global_batch_size=2, num_workers=2) as p:
+  with batching.TrainPipeline(sp, height=32, width=64, global_batch_size=2, num_workers=2) as p:
     b = p.batch(0)
   assert b["depth"].shape == (2, 32, 64)
 
@@ -65,11 +65,12 @@ def test_build_read_and_triplets(tmp_path):
 def test_stride_and_static_frames(tmp_path):
   root = tmp_path / "videos"
   _write_seq(root, "a", 7, static=(2, 3))  # frames 2 and 3 repeat frame 1
-  sp = pipeline.open_split(folder.build_folder(root, tmp_path / "s1", static_threshold=0.01), "train")
+  sp = frame_store.open_split(folder.build_folder(root, tmp_path / "s1", static_threshold=0.01),
+                              "train")
   kept = [int(sp.source[i]["frame_index"]) for i in range(len(sp.source))]
   assert kept == [0, 1, 4, 5, 6]
   np.testing.assert_array_equal(sp.triplets, [[0, 1, 2], [1, 2, 3], [2, 3, 4]])
-  sp = pipeline.open_split(folder.build_folder(root, tmp_path / "s2", stride=2), "train")
+  sp = frame_store.open_split(folder.build_folder(root, tmp_path / "s2", stride=2), "train")
   assert [int(sp.source[i]["frame_index"]) for i in range(len(sp.source))] == [0, 2, 4, 6]
   assert not sp.has_depth
 

@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from mono_vifi_jax import intrinsics
-from mono_vifi_jax.data import kitti, pipeline
+from mono_vifi_jax.data import batching, frame_store, kitti
 from mono_vifi_jax.data.errors import DataError
 
 DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
@@ -43,7 +43,7 @@ def test_build_and_read(tmp_path, raw):
   before = _listing(raw)
   store = kitti.build_kitti(raw, tmp_path / "store", {"train": train})
   assert _listing(raw) == before  # nothing written into the user's data
-  sp = pipeline.open_split(store, "train")
+  sp = frame_store.open_split(store, "train")
   # Frames 0..5 of both cameras, each stored once, although triplets overlap.
   assert len(sp.source) == 12 and len(sp) == 6 and not sp.has_depth
   lines = kitti.read_split_file(train)
@@ -78,14 +78,14 @@ def test_test_split_with_gt_and_missing_neighbours(tmp_path, raw):
 
   store = kitti.build_kitti(raw, tmp_path / "store", {"test": test},
                             gt_depths={"test": tmp_path / "gt_depths.npz"})
-  sp = pipeline.open_split(store, "test")
+  sp = frame_store.open_split(store, "test")
   assert sp.depth_shape == [NH, NW]
   # Frame 0 has no −1 and frame 5 no +1: both neighbours become the centre (docs/conventions.md §8).
   assert len(set(sp.triplets[0].tolist())) == 1 and len(set(sp.triplets[2].tolist())) == 1
   assert len(set(sp.triplets[1].tolist())) == 3
   for t in range(3):
     np.testing.assert_array_equal(sp.source[int(sp.triplets[t][1])]["depth"], gts[t])
-  batches = list(pipeline.eval_batches(sp, height=32, width=64, global_batch_size=2))
+  batches = list(batching.eval_batches(sp, height=32, width=64, global_batch_size=2))
   b = batches[0]
   assert b["depth"].shape == (2, NH, NW)
   np.testing.assert_array_equal(b["depth_hw"], [[NH, NW], [NH - 2, NW]])

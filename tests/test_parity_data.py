@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from mono_vifi_jax.data import augment, pipeline
+from mono_vifi_jax.data import augment, frame_store, samples
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                 "experiments"))
@@ -22,7 +22,7 @@ def _split():
   source = [{"image": rng.integers(0, 256, (40, 100, 3), dtype=np.uint8), "K": k,
              "sequence": b"s", "frame_index": np.int64(i)} for i in range(3)]
   # The second triplet is a missing-neighbour one: three copies of the centre frame.
-  return pipeline.FrameSplit(source, np.array([(0, 1, 2), (1, 1, 1)], np.int64), "mem", None)
+  return frame_store.FrameSplit(source, np.array([(0, 1, 2), (1, 1, 1)], np.int64), "mem", None)
 
 
 def test_a_folder_that_is_not_a_checkout_is_named(tmp_path):
@@ -55,8 +55,8 @@ def test_jitter_draws_are_found_by_the_images_they_made(t):
   split = _split()
   jitters = [augment.ColorJitterParams(order, b, 1.0, 1.0, 0.0) for order, b in
              [((0, 1, 2, 3), 0.85), ((1, 0, 2, 3), 1.15), ((3, 2, 1, 0), 0.9), ((0, 1, 2, 3), 1.1)]]
-  draws = pipeline.SampleDraws(True, True, np.array([0.3, 0.6, 0.2, 0.7]), tuple(jitters))
-  sample = pipeline.sample_from_draws(split, t, draws, height=H, width=W)
+  draws = samples.SampleDraws(True, True, np.array([0.3, 0.6, 0.2, 0.7]), tuple(jitters))
+  sample = samples.sample_from_draws(split, t, draws, height=H, width=W)
   item = _official_item(sample)
   u8 = lambda x: np.rint(np.asarray(x) * 255).astype(np.uint8)
   images = list(sample["frames"]) + [sample["frames_affine"][1]]

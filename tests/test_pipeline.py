@@ -1,4 +1,4 @@
-"""Tests of the host input pipeline (mono_vifi_jax.data.pipeline, .augment)."""
+"""Tests of the host input pipeline: data.frame_store, .samples, .batching, .augment."""
 
 import colorsys
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image, ImageEnhance
 
-from mono_vifi_jax import affine, intrinsics
-from mono_vifi_jax.data import augment, folder, pipeline
+from mono_vifi_jax import intrinsics
+from mono_vifi_jax.data import affine_params, augment, batching, folder, frame_store, samples
 from mono_vifi_jax.data.errors import DataError
 
 H, W = 32, 64           # network input
@@ -35,7 +35,7 @@ def _memory_split(n_frames=8, depth=False, k=None):
       ex["depth"] = np.arange(NH * NW, dtype=np.float32).reshape(NH, NW) + i
     source.append(ex)
   triplets = np.array([(i - 1, i, i + 1) for i in range(1, n_frames - 1)], np.int64)
-  return pipeline.FrameSplit(source, triplets, "mem", (NH, NW) if depth else None)
+  return frame_store.FrameSplit(source, triplets, "mem", (NH, NW) if depth else None)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def _pipe(split, **kw):
   kw.setdefault("global_batch_size", 2)
   kw.setdefault("seed", 7)
   kw.setdefault("num_workers", 2)
-  return pipeline.TrainPipeline(split, **kw)
+  return batching.TrainPipeline(split, **kw)
 
 
 def _equal_batches(a, b):
@@ -90,7 +90,7 @@ def _replay(split, t, seed, epoch, shared=False):
   """Recomputes one sample from the documented draw order, with PIL directly."""
   rng = np.random.default_rng([seed, epoch, t])
   do_color, do_flip = rng.random() > 0.5, rng.random() > 0.5
-  params = affine.sample_affine_params(rng, 1, H, W)
+  params = affine_params.sample_affine_params(rng, 1, H, W)
   p = {k: v[0] for k, v in params.items()}
   natives = []
   for i in split.triplets[t]:
@@ -118,8 +118,8 @@ def test_sample_matches_documented_recipe(split, shared):
   # Find one sample with colour aug and one with flip among the triplets.
   seen = set()
   for t in range(len(split)):
-    s = pipeline.train_sample(split, t, seed=seed, epoch=epoch, height=H, width=W,
-                              shared_color_jitter=shared)
+    s = samples.train_sample(split, t, seed=seed, epoch=epoch, height=H, width=W,
+                             shared_color_jitter=shared)
     do_color, do_flip, params, frames, views, jit = _replay(split, t, seed, epoch, shared)
     assert bool(s["color_aug"]) == do_color and bool(s["flip"]) == do_flip
     seen.add((do_color, do_flip))
@@ -127,7 +127,7 @@ def test_sample_matches_documented_recipe(split, shared):
     np.testing.assert_array_equal(s["frames_affine"], np.stack(views))
     np.testing.assert_array_equal(s["frames_aug"], np.stack(jit[:3]))
     np.testing.assert_array_equal(s["frame_affine_aug"], jit[3])
-    ent = affine.host_affine_entries(params, s["K"][None], H, W)
+    ent = affine_params.host_affine_entries(params, s["K"][None], H, W)
     for k, v in ent.items():
       np.testing.assert_array_equal(s[k], v[0], err_msg=k)
     np.testing.assert_array_equal(s["crop_offset"], [params["w0"][0], params["h0"][0]])
@@ -144,14 +144,14 @@ def test_sample_is_made_from_its_draws(split):
   # train_sample = sample_from_draws(draw_sample(the sample's generator)); changing a draw
   # changes just what it controls.
   seed, epoch, t = 2, 0, 1
-  draws = pipeline.draw_sample(np.random.default_rng([seed, epoch, t]))
-  s = pipeline.train_sample(split, t, seed=seed, epoch=epoch, height=H, width=W)
-  _equal_batches(pipeline.collate([s]), pipeline.collate([
-      pipeline.sample_from_draws(split, t, draws, height=H, width=W)]))
+  draws = samples.draw_sample(np.random.default_rng([seed, epoch, t]))
+  s = samples.train_sample(split, t, seed=seed, epoch=epoch, height=H, width=W)
+  _equal_batches(batching.collate([s]), batching.collate([
+      samples.sample_from_draws(split, t, draws, height=H, width=W)]))
   jitter = augment.ColorJitterParams((3, 2, 1, 0), 1.1, 0.9, 1.2, 0.05)
-  mine = pipeline.SampleDraws(color_aug=True, flip=not draws.flip,
-                              affine_uniforms=np.array([0.5, 0.25, 0.75, 0.1]), jitters=[jitter] * 4)
-  m = pipeline.sample_from_draws(split, t, mine, height=H, width=W)
+  mine = samples.SampleDraws(color_aug=True, flip=not draws.flip,
+                             affine_uniforms=np.array([0.5, 0.25, 0.75, 0.1]), jitters=[jitter] * 4)
+  m = samples.sample_from_draws(split, t, mine, height=H, width=W)
   native = np.asarray(split.source[int(split.triplets[t][1])]["image"])
   flipped = Image.fromarray(native[:, ::-1] if mine.flip else native)
   want = augment.apply_color_jitter(flipped.resize((W, H), Image.LANCZOS), jitter)
@@ -159,17 +159,17 @@ def test_sample_is_made_from_its_draws(split):
   ratio = 1.2 + 0.8 * 0.5
   assert m["ratio"] == np.float32(ratio) and m["angle"] == np.float32(-5.0 + 10.0 * 0.1)
   with pytest.raises(ValueError, match="3 ColorJitter draws for 4"):
-    pipeline.sample_from_draws(split, t, pipeline.SampleDraws(True, False, mine.affine_uniforms,
-                                                              [jitter] * 3), height=H, width=W)
-  no_affine = pipeline.sample_from_draws(split, t, pipeline.SampleDraws(False, False, None, ()),
-                                         height=H, width=W)
+    samples.sample_from_draws(split, t, samples.SampleDraws(True, False, mine.affine_uniforms,
+                                                            [jitter] * 3), height=H, width=W)
+  no_affine = samples.sample_from_draws(split, t, samples.SampleDraws(False, False, None, ()),
+                                        height=H, width=W)
   assert "Rc" not in no_affine and "frames_affine" not in no_affine
 
 
 def test_flip_then_resize(split):
   # A flipped sample's frames are the resize of the mirrored native frame.
   for t in range(len(split)):
-    s = pipeline.train_sample(split, t, seed=1, epoch=0, height=H, width=W, use_affine=False)
+    s = samples.train_sample(split, t, seed=1, epoch=0, height=H, width=W, use_affine=False)
     if s["flip"]:
       native = split.source[split.triplets[t][1]]["image"]
       want = np.asarray(Image.fromarray(native).transpose(Image.FLIP_LEFT_RIGHT)
@@ -241,7 +241,7 @@ def test_depth_input_and_native():
 
 def test_eval_batches_pad_and_shard():
   sp = _memory_split(n_frames=7, depth=True)  # 5 samples
-  out = list(pipeline.eval_batches(sp, height=H, width=W, global_batch_size=4))
+  out = list(batching.eval_batches(sp, height=H, width=W, global_batch_size=4))
   assert len(out) == 2
   np.testing.assert_array_equal(out[1]["_mask"], [True, False, False, False])
   np.testing.assert_array_equal(out[0]["index"], [0, 1, 2, 3])
@@ -250,7 +250,7 @@ def test_eval_batches_pad_and_shard():
   native = sp.source[sp.triplets[2][0]]["image"]
   np.testing.assert_array_equal(
       b["frames"][2, 0], np.asarray(Image.fromarray(native).resize((W, H), Image.LANCZOS)) / np.float32(255))
-  hosts = [list(pipeline.eval_batches(sp, height=H, width=W, global_batch_size=4,
+  hosts = [list(batching.eval_batches(sp, height=H, width=W, global_batch_size=4,
                                       process_index=i, process_count=2)) for i in range(2)]
   for s in range(2):
     for k in out[s]:
@@ -302,7 +302,7 @@ def test_tfds_store_reads_like_memory(tmp_path):
   # Values whose normalisation rounds to the float32 of the in-memory K exactly.
   np.savetxt(root / "seq" / "intrinsics.txt", [[58, 0, 50], [0, 48, 20], [0, 0, 1]])
   store = folder.build_folder(root, tmp_path / "store")
-  sp = pipeline.open_split(store, "train")
+  sp = frame_store.open_split(store, "train")
   mem = _memory_split(n_frames=6, k=np.array([[0.58, 0, 0.5], [0, 1.2, 0.5], [0, 0, 1]], np.float32))
   np.testing.assert_array_equal(sp.triplets, mem.triplets)
   with _pipe(sp) as a, _pipe(mem) as b:
@@ -313,13 +313,14 @@ def test_tfds_store_reads_like_memory(tmp_path):
 def test_triplets_from_sequences():
   seq = ["a", "a", "a", "a", "b", "b", "b", "c"]
   idx = [0, 1, 2, 3, 0, 1, 3, 0]  # b skips frame 2
-  np.testing.assert_array_equal(pipeline.triplets_from_sequences(seq, idx), [[0, 1, 2], [1, 2, 3]])
+  np.testing.assert_array_equal(frame_store.triplets_from_sequences(seq, idx),
+                                [[0, 1, 2], [1, 2, 3]])
 
 
 def test_reads_synthetic_store(tmp_path):
   from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
   builder = synthetic_tfds.prepare(str(tmp_path), "tiny")
-  sp = pipeline.open_split(builder.data_dir, "train")
+  sp = frame_store.open_split(builder.data_dir, "train")
   ds = builder.as_data_source("train")
   n = len(ds)
   assert len(sp.source) == n and sp.has_depth
@@ -344,7 +345,7 @@ def test_size_not_multiple_of_32(split, hw):
   with pytest.raises(DataError, match=bad):
     _pipe(split, height=hw[0], width=hw[1])
   with pytest.raises(DataError, match=bad):  # raised by the call itself, before any next()
-    pipeline.eval_batches(split, height=hw[0], width=hw[1], global_batch_size=2)
+    batching.eval_batches(split, height=hw[0], width=hw[1], global_batch_size=2)
 
 
 def test_bad_batch_and_sharding(split):
@@ -366,10 +367,10 @@ def test_affine_needs_intrinsics():
 
 
 def test_unreadable_frame_is_reported_up_front(split):
-  broken = pipeline.FrameSplit([{"image": np.zeros((4, 4), np.uint8), "K": np.eye(3)}] * 3,
-                               np.array([[0, 1, 2]]), "broken")
+  broken = frame_store.FrameSplit([{"image": np.zeros((4, 4), np.uint8), "K": np.eye(3)}] * 3,
+                                  np.array([[0, 1, 2]]), "broken")
   with pytest.raises(DataError, match="broken frame 0"):
     _pipe(broken, global_batch_size=1)
-  bad_triplets = pipeline.FrameSplit(split.source, np.array([[0, 1, 99]]), "bad")
+  bad_triplets = frame_store.FrameSplit(split.source, np.array([[0, 1, 99]]), "bad")
   with pytest.raises(DataError, match="outside"):
     _pipe(bad_triplets, global_batch_size=1)

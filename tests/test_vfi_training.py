@@ -15,7 +15,7 @@ from torch_ref import torch
 import experiment_scripts
 
 from mono_vifi_jax import metric_writer, pretrained_io, vfi_training as vt
-from mono_vifi_jax.data import pipeline, synthetic, synthetic_tfds
+from mono_vifi_jax.data import frame_store, synthetic, synthetic_tfds
 from mono_vifi_jax.models import ifrnet
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "vfi.py"
@@ -109,7 +109,7 @@ def fake_split(rng, n_frames=8, h=30, w=50):
       "image": rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
   } for _ in range(n_frames)]
   triplets = np.array([(i - 1, i, i + 1) for i in range(1, n_frames - 1)], np.int64)
-  return pipeline.FrameSplit(source=frames, triplets=triplets, name="fake")
+  return frame_store.FrameSplit(source=frames, triplets=triplets, name="fake")
 
 
 def test_reader_resizes_with_cv2_inter_linear(rng):
@@ -219,7 +219,7 @@ def tiny_config(root):
 
 def test_train_steps_reduce_the_loss(tiny_root):
   c = tiny_config(tiny_root)
-  split = pipeline.open_split(synthetic_tfds.prepare(tiny_root, "tiny").data_dir, "train")
+  split = frame_store.open_split(synthetic_tfds.prepare(tiny_root, "tiny").data_dir, "train")
   data = vt.VFIInput(
       vt.TripletReader(split, c.data.height, c.data.width),
       crop=(c.data.crop_height, c.data.crop_width),

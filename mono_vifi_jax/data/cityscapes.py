@@ -32,7 +32,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from PIL import Image
 
-from mono_vifi_jax.data import augment, pipeline
+from mono_vifi_jax.data import augment, frame_store
 from mono_vifi_jax.data.errors import DataError, PathLike
 
 FRAME_GAP = 2
@@ -117,7 +117,7 @@ def crop_test_frame(path: PathLike) -> Image.Image:
   return img.crop((0, 0, w, h * 3 // 4))
 
 
-class Cityscapes(pipeline.FrameStoreBuilder):
+class Cityscapes(frame_store.FrameStoreBuilder):
   """Cityscapes frames: preprocessed training frames (``train``) and the test set (``test``)."""
 
   name = "mono_vifi_cityscapes"
@@ -161,7 +161,7 @@ class Cityscapes(pipeline.FrameStoreBuilder):
       if not path.is_file():
         raise DataError(path, "missing frame", fix)
     if self._check_images:
-      return pipeline.check_images(paths_and_fixes, desc, self._build_workers)
+      return frame_store.check_images(paths_and_fixes, desc, self._build_workers)
     sizes = []
     for path, _ in paths_and_fixes:
       with Image.open(path) as img:
@@ -183,7 +183,7 @@ class Cityscapes(pipeline.FrameStoreBuilder):
                       "Check that the sequence frames were extracted")
     return lines
 
-  def _plan_train(self, root) -> pipeline.SplitPlan:
+  def _plan_train(self, root) -> frame_store.SplitPlan:
     lines = (read_split_file(self._train_files) if self._train_files is not None
              else self._collect(root))
     where = self._train_files or "the collected training frames"
@@ -209,15 +209,15 @@ class Cityscapes(pipeline.FrameStoreBuilder):
     frames = []
     for fname, size in zip(names, sizes):
       city, seq, path, _ = needed[fname]
-      frames.append(pipeline.FrameRecord(
+      frames.append(frame_store.FrameRecord(
           image=(lambda p=path: preprocess_train_frame(p, self._train_size)),
           K=train_intrinsics(cameras[(city, seq)], size, self._train_size),
           sequence=f"train/{city}/{seq}", frame_index=int(fname.split("_")[2])))
     triplets = [[index[offset_frame_name(name, o)] for o in (-FRAME_GAP, 0, FRAME_GAP)]
                 for _, name in lines]
-    return pipeline.SplitPlan(frames, np.array(triplets, np.int64))
+    return frame_store.SplitPlan(frames, np.array(triplets, np.int64))
 
-  def _plan_test(self, root) -> pipeline.SplitPlan:
+  def _plan_test(self, root) -> frame_store.SplitPlan:
     lines = read_split_file(self._test_files)
     needed: Dict[str, Tuple[str, pathlib.Path, str]] = {}  # name → city, path, fix
     samples = []
@@ -245,9 +245,9 @@ class Cityscapes(pipeline.FrameStoreBuilder):
       for f in names:
         K_of.setdefault(f, K)
     index = {f: i for i, f in enumerate(order)}
-    frames = [pipeline.FrameRecord(image=(lambda p=needed[f][1]: crop_test_frame(p)), K=K_of[f],
-                                   sequence=f"test/{needed[f][0]}/{'_'.join(f.split('_')[:2])}",
-                                   frame_index=int(f.split("_")[2])) for f in order]
+    frames = [frame_store.FrameRecord(image=(lambda p=needed[f][1]: crop_test_frame(p)), K=K_of[f],
+                                      sequence=f"test/{needed[f][0]}/{'_'.join(f.split('_')[:2])}",
+                                      frame_index=int(f.split("_")[2])) for f in order]
     triplets = np.array([[index[f] for f in names] for names in samples], np.int64)
     depth_shape = None
     if self._gt_dir is not None:
@@ -265,9 +265,9 @@ class Cityscapes(pipeline.FrameStoreBuilder):
         if centre.depth is None:
           centre.depth = (lambda gt=gt: np.load(gt))
       depth_shape = tuple(max(s[a] for s in shapes) for a in (0, 1))
-    return pipeline.SplitPlan(frames, triplets, depth_shape)
+    return frame_store.SplitPlan(frames, triplets, depth_shape)
 
 
 def build_cityscapes(raw_root: PathLike, data_dir: PathLike, **kwargs) -> str:
   """Builds (once) the Cityscapes frame store; returns its directory. See ``Cityscapes``."""
-  return pipeline.build_store(Cityscapes, raw_root, data_dir, **kwargs)
+  return frame_store.build_store(Cityscapes, raw_root, data_dir, **kwargs)

@@ -24,7 +24,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from mono_vifi_jax.data import pipeline
+from mono_vifi_jax.data import frame_store
 from mono_vifi_jax.data.errors import DataError, PathLike
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -96,7 +96,7 @@ def select_frames(images: Iterable[np.ndarray], threshold: float) -> List[int]:
   return kept
 
 
-class VideoFolder(pipeline.FrameStoreBuilder):
+class VideoFolder(frame_store.FrameStoreBuilder):
   """Frames of ``<root>/<sequence>/image/`` with per-sequence intrinsics and optional depth."""
 
   name = "mono_vifi_video_folder"
@@ -124,8 +124,8 @@ class VideoFolder(pipeline.FrameStoreBuilder):
     splits = self._splits if self._splits is not None else {"train": list_sequences(root)}
     return {name: self._plan_split(root, name, seqs) for name, seqs in splits.items()}
 
-  def _plan_split(self, root, name, seqs) -> pipeline.SplitPlan:
-    frames: List[pipeline.FrameRecord] = []
+  def _plan_split(self, root, name, seqs) -> frame_store.SplitPlan:
+    frames: List[frame_store.FrameRecord] = []
     triplets = []
     with_depth = []
     sizes = []
@@ -136,7 +136,7 @@ class VideoFolder(pipeline.FrameStoreBuilder):
       seq_sizes = set()
 
       def images():
-        for p, img in zip(paths, pipeline.ordered_map(_load_rgb, paths, self._build_workers)):
+        for p, img in zip(paths, frame_store.ordered_map(_load_rgb, paths, self._build_workers)):
           seq_sizes.add(img.shape[:2])
           if len(seq_sizes) > 1:
             raise DataError(p, f"image of size {img.shape[:2]}, other frames of the sequence "
@@ -162,8 +162,8 @@ class VideoFolder(pipeline.FrameStoreBuilder):
         depth = None
         if depth_dir.is_dir():
           depth = self._depth_loader(depth_dir / f"{paths[i].stem}.npy", (h, w))
-        frames.append(pipeline.FrameRecord(image=paths[i], K=K_norm, sequence=seq,
-                                           frame_index=i * self._stride, depth=depth))
+        frames.append(frame_store.FrameRecord(image=paths[i], K=K_norm, sequence=seq,
+                                              frame_index=i * self._stride, depth=depth))
       triplets += [(base + k - 1, base + k, base + k + 1) for k in range(1, len(kept) - 1)]
     if any(with_depth) and not all(with_depth):
       missing = [s for s, f in zip(seqs, with_depth) if not f]
@@ -172,7 +172,7 @@ class VideoFolder(pipeline.FrameStoreBuilder):
     depth_shape = None
     if with_depth and all(with_depth):
       depth_shape = tuple(max(s[a] for s in sizes) for a in (0, 1))
-    return pipeline.SplitPlan(frames, np.array(triplets, np.int64).reshape(-1, 3), depth_shape)
+    return frame_store.SplitPlan(frames, np.array(triplets, np.int64).reshape(-1, 3), depth_shape)
 
   @staticmethod
   def _depth_loader(path: pathlib.Path, hw):
@@ -192,4 +192,4 @@ class VideoFolder(pipeline.FrameStoreBuilder):
 
 def build_folder(raw_root: PathLike, data_dir: PathLike, **kwargs) -> str:
   """Builds (once) the video-folder frame store; returns its directory. See ``VideoFolder``."""
-  return pipeline.build_store(VideoFolder, raw_root, data_dir, **kwargs)
+  return frame_store.build_store(VideoFolder, raw_root, data_dir, **kwargs)

@@ -33,7 +33,7 @@ from typing import Dict, List, Mapping, Optional, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from mono_vifi_jax.data import pipeline
+from mono_vifi_jax.data import frame_store
 from mono_vifi_jax.data.errors import DataError, PathLike
 
 KITTI_K_NORM = np.array([[0.58, 0.0, 0.5],
@@ -242,7 +242,7 @@ def export_gt_depth(raw_root: PathLike, split_file: PathLike, out_path: PathLike
     # The official export always projects into camera 2, whatever the line's side.
     return velodyne_depth_map(raw_root / date, velo, camera=2, vel_depth=True)
 
-  maps = list(tqdm(pipeline.ordered_map(project, lines), total=len(lines),
+  maps = list(tqdm(frame_store.ordered_map(project, lines), total=len(lines),
                    desc="Exporting KITTI Eigen GT"))
   if len({m.shape for m in maps}) == 1:
     data = np.stack(maps)
@@ -259,7 +259,7 @@ def export_gt_depth(raw_root: PathLike, split_file: PathLike, out_path: PathLike
 # Frame store
 # ----------------------------------------------------------------------------
 
-class KittiRaw(pipeline.FrameStoreBuilder):
+class KittiRaw(frame_store.FrameStoreBuilder):
   """KITTI raw frames (one example per frame) with the official normalised K."""
 
   name = "mono_vifi_kitti_raw"
@@ -290,25 +290,25 @@ class KittiRaw(pipeline.FrameStoreBuilder):
     self._check_images = check_images
     super().__init__(**kwargs)
 
-  def _plan_splits(self, root: pathlib.Path) -> Dict[str, pipeline.SplitPlan]:
+  def _plan_splits(self, root: pathlib.Path) -> Dict[str, frame_store.SplitPlan]:
     return {name: self._plan_split(root, name, pathlib.Path(path))
             for name, path in self._split_files.items()}
 
-  def _plan_split(self, root, name, split_file) -> pipeline.SplitPlan:
+  def _plan_split(self, root, name, split_file) -> frame_store.SplitPlan:
     lines = read_split_file(split_file)
     gt = load_gt_depths(self._gt_depths[name]) if name in self._gt_depths else None
     if gt is not None and len(gt) != len(lines):
       raise DataError(self._gt_depths[name], f"{len(gt)} depth maps for the {len(lines)} lines of "
                       f"{split_file}", "Use the gt_depths.npz made for this split file")
     index: Dict[Tuple[str, int, int], int] = {}
-    frames: List[pipeline.FrameRecord] = []
+    frames: List[frame_store.FrameRecord] = []
     gt_of_frame: Dict[int, int] = {}
 
     def frame_id(folder, frame, camera):
       key = (folder, frame, camera)
       if key not in index:
         index[key] = len(frames)
-        frames.append(pipeline.FrameRecord(
+        frames.append(frame_store.FrameRecord(
             image=image_path(root, folder, frame, camera, self._img_ext), K=KITTI_K_NORM,
             sequence=f"{folder}/image_0{camera}", frame_index=frame))
       return index[key]
@@ -335,25 +335,25 @@ class KittiRaw(pipeline.FrameStoreBuilder):
         gt_of_frame.setdefault(c, n - 1)
     if self._check_images:
       fix = f"Re-extract the drive, or remove the lines that use this frame from {split_file}"
-      pipeline.check_images([(rec.image, fix) for rec in frames], f"Checking KITTI {name} images",
-                            self._build_workers)
+      frame_store.check_images([(rec.image, fix) for rec in frames],
+                               f"Checking KITTI {name} images", self._build_workers)
     depth_shape = None
     if gt is not None:
       for f, g in gt_of_frame.items():
         frames[f].depth = (lambda g=g: gt[g])
       depth_shape = tuple(int(max(gt[g].shape[a] for g in gt_of_frame.values())) for a in (0, 1))
-    return pipeline.SplitPlan(frames=frames, triplets=np.array(triplets, np.int64),
-                              depth_shape=depth_shape)
+    return frame_store.SplitPlan(frames=frames, triplets=np.array(triplets, np.int64),
+                                 depth_shape=depth_shape)
 
 
 def build_kitti(raw_root: PathLike, data_dir: PathLike, split_files: Mapping[str, PathLike],
                 gt_depths: Optional[Mapping[str, PathLike]] = None, **kwargs) -> str:
-  """Builds (once) the KITTI frame store and returns its directory for ``pipeline.open_split``.
+  """Builds (once) the KITTI frame store and returns its directory for ``frame_store.open_split``.
 
   Args:
     raw_root: KITTI raw root (read only).
     data_dir: output folder of the store (one per configuration of splits).
     split_files, gt_depths, **kwargs: see ``KittiRaw``.
   """
-  return pipeline.build_store(KittiRaw, raw_root, data_dir, split_files=split_files,
-                              gt_depths=gt_depths, **kwargs)
+  return frame_store.build_store(KittiRaw, raw_root, data_dir, split_files=split_files,
+                                 gt_depths=gt_depths, **kwargs)

@@ -7,7 +7,7 @@ Raw layout (read only)::
 
 Each image (2272×1704) is cropped with the PIL box ``(0, 710, 1704, 1562)``
 (1704×852, the 2:1 strip monodepth2 uses) and stored as PNG; the network input
-is its LANCZOS resize, done by the pipeline. The ground truth is
+is its LANCZOS resize, done by ``data.samples``. The ground truth is
 ``Position3DGrid[:, :, 3]`` of the ``.mat`` (55×305, metres) rows 17:38, i.e.
 21×305, stored as float32. Make3D has no calibration, so ``K`` is NaN
 (single-frame evaluation does not use it). A sample is the frame three times.
@@ -26,7 +26,7 @@ import numpy as np
 from PIL import Image, ImageFile
 from scipy.io import loadmat
 
-from mono_vifi_jax.data import pipeline
+from mono_vifi_jax.data import frame_store
 from mono_vifi_jax.data.errors import DataError, PathLike
 
 CROP_BOX = (0, 710, 1704, 1562)
@@ -108,7 +108,7 @@ def load_depth(path: PathLike) -> np.ndarray:
   return np.asarray(grid[GT_ROWS[0]:GT_ROWS[1], :, GT_CHANNEL], np.float32)
 
 
-class Make3D(pipeline.FrameStoreBuilder):
+class Make3D(frame_store.FrameStoreBuilder):
   """Make3D Test134: cropped images and 21×305 laser depth (split ``test``)."""
 
   name = "mono_vifi_make3d"
@@ -137,8 +137,8 @@ class Make3D(pipeline.FrameStoreBuilder):
     img_paths = [image_path(root, name) for name in names]
     fix = "Restore it or remove the name from the list"
     with _truncated_images(self._allow_truncated):
-      sizes = pipeline.check_images([(p, fix) for p in img_paths], "Checking Make3D images",
-                                    self._build_workers)
+      sizes = frame_store.check_images([(p, fix) for p in img_paths], "Checking Make3D images",
+                                       self._build_workers)
     frames, shapes = [], []
     nan_k = np.full((3, 3), np.nan, np.float32)
     left, top, right, bottom = self._crop_box
@@ -148,15 +148,15 @@ class Make3D(pipeline.FrameStoreBuilder):
                         "Use the original Test134 images")
       gt_path = depth_path(root, name)
       shapes.append(load_depth(gt_path).shape)
-      frames.append(pipeline.FrameRecord(
+      frames.append(frame_store.FrameRecord(
           image=(lambda p=img_path: load_image(p, self._crop_box, self._allow_truncated)),
           K=nan_k, sequence="Test134", frame_index=len(frames),
           depth=(lambda p=gt_path: load_depth(p))))
     triplets = np.repeat(np.arange(len(frames), dtype=np.int64)[:, None], 3, axis=1)
     shape = tuple(max(s[a] for s in shapes) for a in (0, 1))
-    return {"test": pipeline.SplitPlan(frames, triplets, shape)}
+    return {"test": frame_store.SplitPlan(frames, triplets, shape)}
 
 
 def build_make3d(raw_root: PathLike, data_dir: PathLike, **kwargs) -> str:
   """Builds (once) the Make3D frame store; returns its directory. See ``Make3D``."""
-  return pipeline.build_store(Make3D, raw_root, data_dir, **kwargs)
+  return frame_store.build_store(Make3D, raw_root, data_dir, **kwargs)

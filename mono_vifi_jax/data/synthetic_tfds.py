@@ -161,8 +161,8 @@ def prepare(workdir: str, config: Union[str, SyntheticConfig] = "tiny") -> MonoV
   """
   data_dir = os.path.join(workdir, TFDS_SUBDIR)
   builder = MonoVifiSynthetic(data_dir=data_dir, config=config)
-  from mono_vifi_jax.data import pipeline  # pylint: disable=import-outside-toplevel
-  pipeline.prepare_locally(builder, download_dir=os.path.join(data_dir, "downloads"),
-                           # No network: never look for a prepared copy on GCS.
-                           download_config=tfds.download.DownloadConfig(try_download_gcs=False))
+  from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel
+  frame_store.prepare_locally(builder, download_dir=os.path.join(data_dir, "downloads"),
+                              # No network: never look for a prepared copy on GCS.
+                              download_config=tfds.download.DownloadConfig(try_download_gcs=False))
   return builder

@@ -136,8 +136,8 @@ def synthetic_from_tfds(path: str, split: str = "test") -> Tuple[int, Iterator[S
 
 def default_split(store_dir: str) -> str:
   """A store's ``test`` split, or its only split (``DataError`` when neither exists)."""
-  from mono_vifi_jax.data import pipeline  # pylint: disable=import-outside-toplevel
-  splits = pipeline.store_splits(store_dir)
+  from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel
+  splits = frame_store.store_splits(store_dir)
   if "test" in splits:
     return "test"
   if len(splits) != 1:
@@ -160,9 +160,9 @@ def open_store(store_dir: str, split_name: Optional[str], gt_file: Optional[str]
     without ``gt_file``). Raises ``DataError`` when the GT file does not match
     the split or the split has no GT at all.
   """
-  from mono_vifi_jax.data import kitti, pipeline  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import frame_store, kitti  # pylint: disable=import-outside-toplevel
   split_name = split_name or default_split(store_dir)  # names a directory that is no store
-  split = pipeline.open_split(store_dir, split_name)
+  split = frame_store.open_split(store_dir, split_name)
   gts = kitti.load_gt_depths(gt_file) if gt_file else None
   if gts is not None and len(gts) != len(split):
     raise DataError(gt_file, f"{len(gts)} ground-truth maps for the {len(split)} samples of "
@@ -182,12 +182,12 @@ def store_samples(split, gts: Optional[List[np.ndarray]], height: int, width: in
     split: a ``FrameSplit`` (``open_store``).
     gts: ground truth replacing the store's (one map per sample), or None.
     height, width: network size the frames are LANCZOS-resized to.
-    batch_size: samples decoded together (``pipeline.eval_batches``); no effect
+    batch_size: samples decoded together (``batching.eval_batches``); no effect
       on the values.
   """
-  from mono_vifi_jax.data import pipeline  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import batching  # pylint: disable=import-outside-toplevel
   i = 0
-  for batch in pipeline.eval_batches(split, height=height, width=width,
+  for batch in batching.eval_batches(split, height=height, width=width,
                                      global_batch_size=batch_size):
     for j in np.flatnonzero(batch["_mask"]):
       if gts is not None:
