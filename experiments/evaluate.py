@@ -49,16 +49,14 @@ comma-separated; ``--help`` lists every flag. Booleans: ``--post_process``,
 """
 
 import os
-import sys
 import time
 from typing import Any, Dict, List, Optional, Sequence
 
 from absl import flags
 
 from mono_vifi_jax import cli
-from mono_vifi_jax.data.errors import DataError
 from mono_vifi_jax.evaluation import evaluators, metrics, protocols
-from mono_vifi_jax.evaluation.predictor import CheckpointError, Predictor
+from mono_vifi_jax.evaluation.predictor import Predictor
 from mono_vifi_jax.evaluation.sources import SYNTHETIC_FRAMES, SYNTHETIC_SEQUENCES
 
 DATASETS = evaluators.BENCHMARKS
