@@ -6,7 +6,7 @@
 For each gap (frames between the two neighbours), it renders triplets
 ``(t, t + gap/2, t + gap)`` of the synthetic test worlds at the network size and
 prints the PSNR of IFRNet's interpolated frame and of the neighbours' average
-against the exact middle frame (``vfi_training.SyntheticMidframes``,
+against the exact middle frame (``data.triplets.SyntheticMidframes``,
 ``vfi_training.evaluate_psnr``). Gap 2 is what a real video can score (the
 teacher's training triplets); gap 1 is what Mono-ViFI asks of it (t ± ½).
 """
@@ -18,8 +18,8 @@ import time
 
 import jax
 
-from mono_vifi_jax import pretrained_io, vfi_training
-from mono_vifi_jax.data import synthetic_tfds
+from mono_vifi_jax import pretrained_io, training, vfi_training
+from mono_vifi_jax.data import synthetic_tfds, triplets
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -53,7 +53,7 @@ def main(argv=None) -> dict:
     params = vfi_training.init_params(size, seed=0)
   height = args.height or int(meta.get("height", 64))
   width = args.width or int(meta.get("width", 192))
-  mesh = vfi_training.make_mesh()
+  mesh = training.make_data_mesh()
   batch = max(args.batch_size // mesh.devices.size, 1) * mesh.devices.size
   seeds = [synthetic_tfds.TEST_SEED_OFFSET + i for i in range(args.worlds)]
   rows = []
@@ -62,7 +62,7 @@ def main(argv=None) -> dict:
   print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8}")
   for gap in args.gaps:
     start = time.time()
-    reader = vfi_training.SyntheticMidframes(seeds, args.frames, gap, height, width)
+    reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width)
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
            "seconds": round(time.time() - start, 1)}

@@ -82,13 +82,13 @@ def compile_step(config, devices=None, batch_size=None):
   # pylint: disable=import-outside-toplevel
   import jax
   from mono_vifi_jax import train_step as ts
-  from mono_vifi_jax import trainer
+  from mono_vifi_jax import trainer, training
   from mono_vifi_jax.data import fake
 
   nets = trainer.build_networks(config)
   tx = ts.make_optimizer(config.optim.lr, weight_decay=config.optim.weight_decay)
-  mesh = ts.make_data_mesh(devices)
-  state = ts.replicate(
+  mesh = training.make_data_mesh(devices)
+  state = training.replicate(
       jax.device_get(
           ts.create_train_state(
               nets.init(jax.random.PRNGKey(0), config.data.height, config.data.width),

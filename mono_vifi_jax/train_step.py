@@ -1,7 +1,10 @@
-"""The train state, the optimiser of the official code, and the jitted train step.
+"""The depth trainer's state, the optimiser of the official code, and the jitted train step.
 
 One step = ``compute_losses`` for the three targets, its gradient, the
-official gradient clipping and AdamW update, all in one XLA program.
+official gradient clipping and AdamW update, all in one XLA program. The
+pieces shared with the IFRNet pre-training (AdamW, the clip norm and
+coefficient, the mesh and shardings) are ``training``'s; this module composes
+them into the official update.
 
 The official optimiser sees every depth-encoder parameter twice, because the
 shared encoder is registered both as ``encoder`` and as ``encoder_mf``
@@ -19,13 +22,11 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 import flax
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
-from mono_vifi_jax import mono_vifi, xla_options
+from mono_vifi_jax import mono_vifi, training, xla_options
 
 Array = jax.Array
-PyTree = Any
 
 
 @flax.struct.dataclass
@@ -51,15 +52,12 @@ class TrainState:
 
 def make_optimizer(lr: float = 1e-4, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8,
                    weight_decay: float = 1e-2) -> optax.GradientTransformation:
-  """``torch.optim.AdamW`` with the learning rate as an injectable hyper-parameter.
+  """``torch.optim.AdamW`` (``training.adamw``) with the learning rate injectable.
 
-  optax's ``adamw`` equals PyTorch's for these settings: decoupled decay
-  ``p·(1 − lr·wd)`` on every parameter (biases and BatchNorm included) and
-  ``lr·m̂/(√v̂ + eps)``. The rate is set from the global step by the train step,
-  so a second encoder update per step does not advance the schedule.
+  The rate is set from the global step by the train step, so a second encoder
+  update per step does not advance the schedule.
   """
-  return optax.inject_hyperparams(optax.adamw)(learning_rate=lr, b1=b1, b2=b2, eps=eps,
-                                               weight_decay=weight_decay)
+  return training.adamw(lr, b1=b1, b2=b2, eps=eps, weight_decay=weight_decay, injectable=True)
 
 
 def step_decay_schedule(lr: float, steps_per_epoch: int, decay_epochs: Sequence[int],
@@ -88,16 +86,6 @@ def create_train_state(variables: Mapping[str, Mapping[str, Any]], rng: Array,
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, batch_stats=batch_stats,
                     opt_state={"encoder": tx.init(enc), "rest": tx.init(rest)},
                     vfi=dict(variables["vfi"]), rng=rng)
-
-
-def _sq_norm(tree) -> Array:
-  return sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree))
-
-
-def _set_lr(opt_state, lr):
-  hp = dict(opt_state.hyperparams)
-  hp["learning_rate"] = jnp.asarray(lr, jnp.float32)
-  return opt_state._replace(hyperparams=hp)
 
 
 def train_step(state: TrainState, batch: Mapping[str, Array], *, nets: mono_vifi.Networks,
@@ -169,19 +157,19 @@ def apply_gradients(state: TrainState, grads: Mapping[str, Any], *,
   """
   g_enc, g_rest = split_params(grads)
   # clip_grad_norm_ over the parameter list, in which the encoder appears `encoder_copies` times.
-  grad_norm = jnp.sqrt(encoder_copies * _sq_norm(g_enc) + _sq_norm(g_rest))
-  coef = jnp.minimum(1.0, clip_norm / (grad_norm + 1e-6))
+  grad_norm = jnp.sqrt(encoder_copies * training.sq_norm(g_enc) + training.sq_norm(g_rest))
+  coef = training.clip_coefficient(grad_norm, clip_norm)
   g_enc = jax.tree_util.tree_map(lambda g: g * coef ** encoder_copies, g_enc)
   g_rest = jax.tree_util.tree_map(lambda g: g * coef, g_rest)
 
   lr = schedule(state.step)
   p_enc, p_rest = split_params(state.params)
-  opt_rest = _set_lr(state.opt_state["rest"], lr)
+  opt_rest = training.set_learning_rate(state.opt_state["rest"], lr)
   upd_rest, opt_rest = tx.update(g_rest, opt_rest, p_rest)
   for name, scale in (lr_scales or {}).items():  # a per-network learning-rate multiplier
     upd_rest[name] = jax.tree_util.tree_map(lambda u, s=scale: u * s, upd_rest[name])
   new_rest = optax.apply_updates(p_rest, upd_rest)
-  opt_enc = _set_lr(state.opt_state["encoder"], lr)
+  opt_enc = training.set_learning_rate(state.opt_state["encoder"], lr)
   # Parameters the encoder's forward never reads (Lite-Mono's unused norms) have
   # no gradient in PyTorch, so AdamW skips them: no update, no weight decay.
   trainable = backbone.trainable_mask(p_enc) if backbone is not None and backbone.unused_params \
@@ -195,45 +183,11 @@ def apply_gradients(state: TrainState, grads: Mapping[str, Any], *,
     new_enc = optax.apply_updates(new_enc, upd_enc)
 
   new_params = dict(new_rest, encoder=new_enc)
-  update_norm = jnp.sqrt(_sq_norm(jax.tree_util.tree_map(jnp.subtract, new_params, state.params)))
-  norms = dict(grad_norm=grad_norm, param_norm=jnp.sqrt(_sq_norm(new_params)),
+  update_norm = jnp.sqrt(
+      training.sq_norm(jax.tree_util.tree_map(jnp.subtract, new_params, state.params)))
+  norms = dict(grad_norm=grad_norm, param_norm=jnp.sqrt(training.sq_norm(new_params)),
                update_norm=update_norm, learning_rate=lr)
   return new_params, {"encoder": opt_enc, "rest": opt_rest}, norms
-
-
-def make_data_mesh(devices=None) -> jax.sharding.Mesh:
-  """A one-axis ``"data"`` mesh over ``devices`` (default: all), in GSPMD's auto mode.
-
-  Auto axis types let XLA propagate shardings through the step (the batch is
-  sharded on its first axis, everything else replicated) without per-op
-  sharding annotations.
-  """
-  devices = jax.devices() if devices is None else list(devices)
-  return jax.make_mesh((len(devices),), ("data",), devices=devices,
-                       axis_types=(jax.sharding.AxisType.Auto,))
-
-
-def replicate(tree: PyTree, mesh: jax.sharding.Mesh) -> PyTree:
-  """Places a host pytree (identical on every process) fully replicated on ``mesh``.
-
-  Unlike ``jax.device_put``, this needs no cross-process check, so processes
-  that reach it at different times (one still compiling) do not time out.
-  """
-  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-  return jax.tree_util.tree_map(
-      lambda x: jax.make_array_from_process_local_data(replicated, np.asarray(x)), tree)
-
-
-def host_barrier(name: str, timeout_s: float = 3600.0) -> None:
-  """Waits until every process reaches ``name`` (a no-op with one process).
-
-  Used after compiling the step: the first collective of a CPU (gloo) job
-  times out after 30 s if one process is still compiling.
-  """
-  if jax.process_count() == 1:
-    return
-  from jax._src import distributed  # pylint: disable=import-outside-toplevel
-  distributed.global_state.client.wait_at_barrier(name, int(timeout_s * 1000))
 
 
 def jit_train_step(mesh: Optional[jax.sharding.Mesh] = None, **kwargs):
@@ -249,7 +203,6 @@ def jit_train_step(mesh: Optional[jax.sharding.Mesh] = None, **kwargs):
     return xla_options.jit(functools.partial(train_step, **kwargs), donate_argnums=(0,))
   kwargs.setdefault("data_shards", mesh.shape["data"])
   fn = functools.partial(train_step, **kwargs)
-  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-  sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  replicated, sharded = training.replicated(mesh), training.batch_sharded(mesh)
   return xla_options.jit(fn, in_shardings=(replicated, sharded),
                          out_shardings=(replicated, replicated), donate_argnums=(0,))

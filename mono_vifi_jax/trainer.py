@@ -1,8 +1,9 @@
 """``train_and_evaluate(config, workdir)``: the Mono-ViFI training loop.
 
-Sections: data, networks and the frozen teacher, mesh and state, resume, the
-loop (step, logs, NaN checks, checkpoints, end-of-epoch evaluation), and the
-final pictures. ``experiments/train.py`` only parses flags and calls this.
+Sections: data, networks and the frozen teacher, phases, and the loop: the
+mesh, state and resume, one jitted step per phase, run by ``training.train_loop``
+(compile, logs, NaN checks, checkpoints, end-of-epoch evaluation; shared with
+the IFRNet pre-training). ``run.py`` (behind ``experiments/train.py``) calls this.
 
 The run is exactly resumable: the state (step, parameters, BatchNorm
 statistics, optimiser, RNG) is checkpointed whole, and every batch is a pure
@@ -10,19 +11,16 @@ function of (seed, step), so restarting in the same workdir continues as if
 never interrupted.
 """
 
-import collections
 import dataclasses
 import os
-import time
-from typing import Any, Callable, Deque, Dict, Iterator, List, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 
 from mono_vifi_jax import checkpoint as ckpt_lib
-from mono_vifi_jax import metric_writer, mono_vifi, pretrained_io
+from mono_vifi_jax import metric_writer, mono_vifi, pretrained_io, training
 from mono_vifi_jax import train_step as ts
 from mono_vifi_jax.data import pipeline as data_pipeline
 from mono_vifi_jax.models import pose as pose_lib
@@ -46,30 +44,6 @@ def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
         f"config.data.store_dir is empty for dataset {ds.name!r}: build the store once "
         "with `python experiments/build_dataset.py` and pass its directory")
   return data_pipeline.open_split(ds.store_dir, split)
-
-
-def _global_batch(local: Dict[str, np.ndarray], sharding) -> Dict[str, jax.Array]:
-  """Host-local numpy batch -> global arrays sharded along the batch axis."""
-  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(local[k]))
-          for k in mono_vifi.BATCH_KEYS if k in local}
-
-
-def on_devices(batches: Iterator[Dict[str, np.ndarray]], sharding,
-               ahead: int = 1) -> Iterator[Dict[str, jax.Array]]:
-  """Host batches -> global device batches, ``ahead`` copies in flight (double buffering).
-
-  Each batch's host-to-device copy is started ``ahead`` batches before it is
-  handed out, so with asynchronous dispatch the copy of the next batch
-  overlaps the step running on the current one, also when the loop waits for
-  a step's metrics. The batches and their order are unchanged.
-  """
-  queue: Deque[Dict[str, jax.Array]] = collections.deque()
-  for local in batches:
-    queue.append(_global_batch(local, sharding))
-    if len(queue) > ahead:
-      yield queue.popleft()
-  while queue:
-    yield queue.popleft()
 
 
 # ---------------------------------------------------------------------------
@@ -282,20 +256,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   run_phases = phases(config)
   schedule = phase_schedule(run_phases, ts.step_decay_schedule(
       config.optim.lr, steps_per_epoch, list(config.optim.decay_epochs)))
-  mesh = ts.make_data_mesh()
-  batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  mesh = training.make_data_mesh()
   if config.data.batch_size % jax.device_count():
     raise ValueError(f"config.data.batch_size={config.data.batch_size} is not divisible by the "
                      f"{jax.device_count()} devices")
   rng = jax.random.PRNGKey(config.seed)
   init_rng, state_rng = jax.random.split(rng)
-  state = ts.create_train_state(initial_variables(config, nets, init_rng), state_rng, tx)
-  state = ts.replicate(jax.device_get(state), mesh)
+  # Built before anything is written: bad weights or teacher settings fail here.
+  fresh = ts.create_train_state(initial_variables(config, nets, init_rng), state_rng, tx)
 
   checkpointer = ckpt_lib.Checkpointer(workdir, keep=config.keep_checkpoints)
   ckpt_lib.save_config(workdir, config.to_dict(), step=checkpointer.latest_step())
-  if checkpointer.latest_step() is not None:
-    state = checkpointer.restore(state)
+  state, _ = training.init_or_restore(checkpointer, mesh, lambda: fresh)
+  fresh = None  # the run holds the replicated copy
   start = int(jax.device_get(state.step))
 
   # One jitted step per phase (phases that train alike share it). Only the
@@ -318,41 +291,31 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   for p, end in zip(run_phases, [q.start for q in run_phases[1:]] + [total_steps]):
     if end > start and p.start < total_steps:
       writer.print(f"steps {p.start}-{min(end, total_steps)}: phase {p.name!r}, {p.describe()}")
-  last: Dict[str, float] = {}
-  metrics = None
-  compiled = {}
+
+  def step_for(step):
+    p = phase_at(run_phases, step)
+    return p.objective, step_fns[p.step_key]
+
+  def before_step(step, state):
+    p = phase_at(run_phases, step)
+    if step == p.start and p.init:
+      state = training.replicate(
+          jax.device_get(state.replace(params=PHASE_INITS[p.init](state.params))), mesh)
+      writer.print(f"step {step}: phase {p.name!r} starts with {p.init} "
+                   f"(config.phases.{p.name}.init)")
+    return state
+
+  cadence = training.Cadence(
+      log_every=config.log_every, checkpoint_every=config.checkpoint_every,
+      steps_per_epoch=steps_per_epoch, eval_every_steps=config.evals.every_steps,
+      eval_every_epochs=config.evals.every_epochs)
   try:
-    batches = on_devices(pipe.iterate(start, total_steps - start), batch_sharding)
-    for step, batch in zip(range(start, total_steps), batches):
-      p = phase_at(run_phases, step)
-      if step == p.start and p.init:
-        state = ts.replicate(
-            jax.device_get(state.replace(params=PHASE_INITS[p.init](state.params))), mesh)
-        writer.print(f"step {step}: phase {p.name!r} starts with {p.init} "
-                     f"(config.phases.{p.name}.init)")
-      if p.step_key not in compiled:
-        t_compile = time.time()
-        compiled[p.step_key] = step_fns[p.step_key].lower(state, batch).compile()
-        writer.print(f"compiled the {p.objective} train step in {time.time() - t_compile:.1f} s")
-        ts.host_barrier(f"train_step_compiled_{len(compiled)}")
-      state, metrics = compiled[p.step_key](state, batch)
-      done = step + 1
-      end_of_epoch = done % steps_per_epoch == 0
-      save_now = done % config.checkpoint_every == 0 or end_of_epoch or done == total_steps
-      if done % config.log_every == 0 or save_now or done == start + 1:
-        last = metric_writer.to_host_scalars(metrics)
-        metric_writer.check_finite(last, done)
-        last.update(writer.progress(done, last["loss"]))
-        writer.write(done, last)
-      if save_now:
-        checkpointer.save(done, state)
-      if evaluate_fn is not None and (
-          done == total_steps
-          or (config.evals.every_steps > 0 and done % config.evals.every_steps == 0)
-          or (end_of_epoch and (done // steps_per_epoch) % config.evals.every_epochs == 0)):
-        results = evaluate_fn(state, nets, done)
-        writer.write(done, results, prefix="eval/")
-        writer.print(f"step {done}: " + ", ".join(f"{k} {v:.4f}" for k, v in results.items()))
+    batches = training.on_devices(pipe.iterate(start, total_steps - start),
+                                  training.batch_sharded(mesh), keys=mono_vifi.BATCH_KEYS)
+    state, last = training.train_loop(
+        state, batches, step_for=step_for, start=start, end=total_steps, total_steps=total_steps,
+        cadence=cadence, writer=writer, checkpointer=checkpointer, before_step=before_step,
+        evaluate=None if evaluate_fn is None else lambda s, done: evaluate_fn(s, nets, done))
   finally:
     writer.close()
     pipe.close()

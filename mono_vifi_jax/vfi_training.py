@@ -5,61 +5,49 @@ run ends by writing ``<workdir>/vfi_weights`` (``pretrained_io`` format,
 network ``vfi``), which the depth trainer reads with
 ``pretrained_io.load_pretrained(dir)[0]["vfi"]``.
 
+Built on ``training`` (mesh and placement, AdamW and the torch clip, the loop
+with its logs, checkpoints and resume), as the depth trainer is; this module
+holds what is IFRNet's: the state and step, the schedule, initial and final
+weights, and the PSNR evaluation. The input (triplets, augmentation, the
+deterministic batcher) is ``data.triplets``.
+
 Optimisation (docs/conventions.md §5, §10): AdamW (lr 1e-4, β 0.9/0.999, eps 1e-8, decoupled
 weight decay 1e-2 on every parameter), a cosine learning rate from 1e-4 to
 1e-5 stepped every iteration with ``T_max`` = the total number of steps
 (``CosineAnnealingLR``), and ``clip_grad_norm_(5)`` before every update.
+IFRNet is called as ``model(prev, next, embt=0.5, imgt=centre)``.
 
-Data (docs/conventions.md §5): each sample is a (prev, centre, next) triplet of a
-``pipeline.FrameSplit``; every frame is resized with OpenCV ``INTER_LINEAR`` to
-the configured ``height × width``, then, on the host in NumPy and in this
-order: a random ``crop_height × crop_width`` crop (the same window for the
-three frames), an RGB↔BGR swap (p = 0.5), a vertical flip (p = 0.3), a
-horizontal flip (p = 0.5) and a time reversal (p = 0.5, swapping prev and
-next); then ``/255``. IFRNet is called as ``model(prev, next, embt=0.5,
-imgt=centre)``.
-
-Randomness and resume: epoch ``e = step // steps_per_epoch`` visits the
-triplets in the order ``default_rng(seed + e).permutation(N)`` (remainder
-dropped), and sample ``j`` of the global batch of step ``s`` draws its
-augmentation from ``default_rng([seed, s, j])``. A batch is therefore a pure
-function of ``(seed, step)``, and restoring a checkpoint (step, params,
-optimiser) resumes the run exactly.
+Resume: a batch is a pure function of ``(seed, step)`` (``data.triplets``), so
+restoring a checkpoint (step, params, optimiser) resumes the run exactly.
 """
 
-import collections
-import concurrent.futures
-import dataclasses
 import json
 import math
 import os
 import shutil
-import types
-from typing import Any, Callable, Dict, Iterator, Mapping, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
-import cv2
 import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mono_vifi_jax import checkpoint, metric_writer, pretrained_io, vfi_losses, xla_options
-from mono_vifi_jax.data import pipeline, synthetic
+from mono_vifi_jax import checkpoint, metric_writer, pretrained_io, training, vfi_losses
+from mono_vifi_jax import xla_options
+from mono_vifi_jax.data import pipeline, triplets
 from mono_vifi_jax.models import ifrnet
 
 Array = jax.Array
-Batch = Dict[str, np.ndarray]
 
 EMBT = ifrnet.EMBT  # the interpolated frame is the temporal middle
-CLIP_EPS = 1e-6  # torch clip_grad_norm_: coef = max_norm / (norm + 1e-6)
 WEIGHTS_DIR = "vfi_weights"
 EVAL_FILE = "eval_vfi.json"
 DATASETS = ("kitti", "cityscapes", "folder", "synthetic")
 
 
 # ----------------------------------------------------------------------------
-# Optimiser
+# Schedule, train state and step
 # ----------------------------------------------------------------------------
 
 def cosine_schedule(base_lr: float, eta_min: float, total_steps: int) -> Callable[[Array], Array]:
@@ -77,37 +65,6 @@ def cosine_schedule(base_lr: float, eta_min: float, total_steps: int) -> Callabl
 
   return schedule
 
-
-def make_optimizer(schedule: Callable[[Array], Array], b1: float = 0.9, b2: float = 0.999,
-                   eps: float = 1e-8, weight_decay: float = 1e-2) -> optax.GradientTransformation:
-  """``torch.optim.AdamW`` with a per-step learning rate.
-
-  optax's ``adamw`` equals PyTorch's here: ``p ← p − lr·(m̂/(√v̂ + eps) + wd·p)``,
-  i.e. decay ``p·(1 − lr·wd)`` on every parameter (biases and PReLU slopes
-  included), with the bias-corrected moments; update ``k`` uses ``schedule(k)``.
-  """
-  return optax.adamw(learning_rate=schedule, b1=b1, b2=b2, eps=eps, weight_decay=weight_decay)
-
-
-def clip_grad_norm(grads: Any, max_norm: float) -> Tuple[Any, Array]:
-  """``torch.nn.utils.clip_grad_norm_``: scales by ``min(1, max_norm/(‖g‖ + 1e-6))``.
-
-  Returns:
-    ``(clipped grads, ‖g‖)``: the global L2 norm before clipping.
-  """
-  leaves = jax.tree_util.tree_leaves(grads)
-  norm = jnp.sqrt(sum(jnp.sum(jnp.square(g.astype(jnp.float32))) for g in leaves))
-  coef = jnp.minimum(max_norm / (norm + CLIP_EPS), 1.0)
-  return jax.tree_util.tree_map(lambda g: g * coef.astype(g.dtype), grads), norm
-
-
-def _norm(tree) -> Array:
-  return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
-
-
-# ----------------------------------------------------------------------------
-# Train state and step
-# ----------------------------------------------------------------------------
 
 @flax.struct.dataclass
 class VFITrainState:
@@ -151,293 +108,50 @@ def train_step(state: VFITrainState, batch: Mapping[str, Array], *, model: ifrne
     return vfi_losses.vfi_loss(out, batch["imgt"])
 
   (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-  grads, grad_norm = clip_grad_norm(grads, clip_norm)
+  grads, grad_norm = training.clip_grad_norm(grads, clip_norm)
   updates, opt_state = tx.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
-  metrics = dict(terms, grad_norm=grad_norm, param_norm=_norm(params), update_norm=_norm(updates),
+  metrics = dict(terms, grad_norm=grad_norm, param_norm=jnp.sqrt(training.sq_norm(params)),
+                 update_norm=jnp.sqrt(training.sq_norm(updates)),
                  learning_rate=schedule(state.step))
   return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
-def make_mesh(devices: Optional[Sequence[Any]] = None) -> jax.sharding.Mesh:
-  """A one-axis ``"data"`` mesh over ``devices`` (default: all)."""
-  return jax.sharding.Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
+def jit_train_step(config, total_steps: int, mesh) -> Tuple[Callable, optax.GradientTransformation,
+                                                             Callable[[Array], Array]]:
+  """``(jitted step, tx, schedule)`` of ``config`` (``model.size``, ``optim.*``) on ``mesh``.
 
-
-def shardings(mesh) -> Tuple[jax.sharding.NamedSharding, jax.sharding.NamedSharding]:
-  """(replicated, batch-sharded along axis 0 over ``data``) shardings of ``mesh``.
-
-  Place the state with the replicated one before the first step: an
-  uncommitted state would make the second call (on the step's own outputs)
-  compile again.
+  The state is replicated and donated, the batch sharded on ``data``. One per
+  configuration and process (``training.cached``), so that repeated runs (tests,
+  a resume after ``stop_at``) compile once.
   """
-  return (jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()),
-          jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data")))
+  o = config.optim
+  size, total_steps, clip_norm = str(config.model.size), int(total_steps), float(o.clip_norm)
+  lr, eta_min, b1, b2, eps, wd = (float(v) for v in (o.lr, o.eta_min, o.b1, o.b2, o.eps,
+                                                     o.weight_decay))
 
-
-class _StepKey(NamedTuple):
-  size: str
-  lr: float
-  eta_min: float
-  total_steps: int
-  b1: float
-  b2: float
-  eps: float
-  weight_decay: float
-  clip_norm: float
-  mesh: Any
-
-
-# Jitted steps by hyper-parameters, so that repeated runs in one process (tests,
-# a resume after `stop_at`) reuse one compilation.
-_STEP_CACHE: Dict[_StepKey, Tuple[Callable, optax.GradientTransformation, Callable]] = {}
-
-
-def jit_train_step(key: _StepKey):
-  """``(jitted step, tx, schedule)``: state replicated and donated, batch sharded on ``data``."""
-  if key not in _STEP_CACHE:
-    schedule = cosine_schedule(key.lr, key.eta_min, key.total_steps)
-    tx = make_optimizer(schedule, key.b1, key.b2, key.eps, key.weight_decay)
-    fn = lambda state, batch: train_step(state, batch, model=ifrnet.IFRNet(key.size), tx=tx,
-                                         schedule=schedule, clip_norm=key.clip_norm)
-    replicated, sharded = shardings(key.mesh)
+  def build():
+    schedule = cosine_schedule(lr, eta_min, total_steps)
+    tx = training.adamw(schedule, b1=b1, b2=b2, eps=eps, weight_decay=wd)
+    fn = lambda state, batch: train_step(state, batch, model=ifrnet.IFRNet(size), tx=tx,
+                                         schedule=schedule, clip_norm=clip_norm)
+    replicated, sharded = training.replicated(mesh), training.batch_sharded(mesh)
     step = xla_options.jit(fn, in_shardings=(replicated, sharded),
                            out_shardings=(replicated, replicated), donate_argnums=(0,))
-    _STEP_CACHE[key] = (step, tx, schedule)
-  return _STEP_CACHE[key]
+    return step, tx, schedule
 
-
-def step_key(config, total_steps: int, mesh) -> _StepKey:
-  return _StepKey(
-      str(config.model.size), float(config.optim.lr), float(config.optim.eta_min), int(total_steps),
-      float(config.optim.b1), float(config.optim.b2), float(config.optim.eps),
-      float(config.optim.weight_decay), float(config.optim.clip_norm), mesh)
-
-
-# ----------------------------------------------------------------------------
-# Data
-# ----------------------------------------------------------------------------
-
-class TripletReader:
-  """Triplets of a ``FrameSplit`` with every frame resized to ``height × width``.
-
-  Args:
-    split: the split.
-    height, width: frame size after ``cv2.resize(..., INTER_LINEAR)`` (the
-      reference resizes the uint8 RGB frames with OpenCV's default).
-    cache: keep resized frames in memory (for small stores: decodes each PNG once).
-  """
-
-  def __init__(self, split: pipeline.FrameSplit, height: int, width: int, cache: bool = False):
-    self.split = split
-    self.height, self.width = int(height), int(width)
-    self._cache = {} if cache else None
-
-  def __len__(self) -> int:
-    return len(self.split)
-
-  def frame(self, i: int) -> np.ndarray:
-    """uint8 ``[H, W, 3]`` RGB frame ``i`` of the store at the configured size."""
-    i = int(i)
-    if self._cache is not None and i in self._cache:
-      return self._cache[i]
-    img = np.asarray(self.split.source[i]["image"])
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
-      raise ValueError(f"{self.split.name} frame {i}: image is {img.dtype} {img.shape}, "
-                       "not uint8 [h, w, 3]; rebuild the store")
-    if img.shape[:2] != (self.height, self.width):
-      img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
-    if self._cache is not None:
-      self._cache[i] = img
-    return img
-
-  def triplet(self, t: int) -> np.ndarray:
-    """uint8 ``[3, H, W, 3]``: frames (prev, centre, next) of triplet ``t``."""
-    return np.stack([self.frame(i) for i in self.split.triplets[int(t)]])
-
-
-class SyntheticMidframes:
-  """Triplets ``(frame t, the exact frame at t + gap/2, frame t + gap)`` of the synthetic world.
-
-  A real video holds the middle frame only for even gaps: the teacher is
-  trained and scored on ``(t − 1, t, t + 1)``, a 2-frame gap. Mono-ViFI uses it
-  at the 1-frame gap, for the virtual frames t ± ½ between real neighbours,
-  which only the synthetic world can render exactly. Frames are rendered at
-  ``height × width`` (no resize). Stands in for a ``TripletReader`` in
-  ``evaluate_psnr``.
-
-  Args:
-    seeds: world seeds (``synthetic_tfds.TEST_SEED_OFFSET + i``: the test worlds).
-    frames: start frames ``t = 0 .. frames − 1`` per world.
-    gap: frames between the two neighbours (1 or 2).
-    height, width: image size.
-  """
-
-  def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int):
-    if gap <= 0:
-      raise ValueError(f"gap must be positive, got {gap}")
-    self.gap, self.height, self.width = float(gap), int(height), int(width)
-    self._scenes = [synthetic.make_scene(int(s)) for s in seeds]
-    self._starts = [(i, t) for i in range(len(self._scenes)) for t in range(int(frames))]
-    self.split = types.SimpleNamespace(
-        name=f"synthetic worlds {list(seeds)} at a {gap:g}-frame gap")
-
-  def __len__(self) -> int:
-    return len(self._starts)
-
-  def triplet(self, t: int) -> np.ndarray:
-    """uint8 ``[3, H, W, 3]``: frames (t, t + gap/2, t + gap) of sample ``t``'s world."""
-    scene_index, start = self._starts[int(t)]
-    scene = self._scenes[scene_index]
-    return np.stack([synthetic.render_frame(scene, start + k * self.gap / 2, self.height,
-                                            self.width)["image"] for k in range(3)])
-
-
-@dataclasses.dataclass(frozen=True)
-class Augmentation:
-  """One sample's augmentation: crop offset (rows ``y0``, columns ``x0``) and four coins."""
-  y0: int
-  x0: int
-  swap_rgb: bool
-  vflip: bool
-  hflip: bool
-  reverse_time: bool
-
-
-def sample_augmentation(rng: np.random.Generator, height: int, width: int,
-                        crop: Tuple[int, int]) -> Augmentation:
-  """Draws, in the reference's order: crop row, crop column, then the four coins."""
-  ch, cw = crop
-  if not (0 < ch <= height and 0 < cw <= width):
-    raise ValueError(f"crop {ch}x{cw} does not fit the {height}x{width} frames")
-  y0 = int(rng.integers(0, height - ch + 1))
-  x0 = int(rng.integers(0, width - cw + 1))
-  return Augmentation(y0, x0, swap_rgb=bool(rng.random() < 0.5), vflip=bool(rng.random() < 0.3),
-                      hflip=bool(rng.random() < 0.5), reverse_time=bool(rng.random() < 0.5))
-
-
-def apply_augmentation(frames: np.ndarray, aug: Augmentation, crop: Tuple[int, int]) -> np.ndarray:
-  """Crop, RGB↔BGR, vertical flip, horizontal flip, time reversal of ``[3, H, W, 3]`` frames."""
-  ch, cw = crop
-  out = frames[:, aug.y0:aug.y0 + ch, aug.x0:aug.x0 + cw]
-  if aug.swap_rgb:
-    out = out[..., ::-1]
-  if aug.vflip:
-    out = out[:, ::-1]
-  if aug.hflip:
-    out = out[:, :, ::-1]
-  if aug.reverse_time:
-    out = out[::-1]  # prev ↔ next; the centre stays in the middle
-  return np.ascontiguousarray(out)
-
-
-def to_float(frames: np.ndarray) -> np.ndarray:
-  """uint8 → float32 in [0, 1] (``/255`` as the reference, after augmentation)."""
-  return frames.astype(np.float32) / 255.0
-
-
-def as_batch(triplets: Sequence[np.ndarray]) -> Batch:
-  """``[3, h, w, 3]`` float triplets → ``{"img0", "imgt", "img1"}: [B, h, w, 3]``."""
-  stack = np.stack(triplets)
-  return {"img0": stack[:, 0], "imgt": stack[:, 1], "img1": stack[:, 2]}
-
-
-class VFIInput:
-  """Deterministic, resumable training batches of augmented triplets.
-
-  Args:
-    reader: the ``TripletReader`` of the training split.
-    crop: ``(crop_height, crop_width)``.
-    global_batch_size: samples per step over all processes.
-    seed: the run's seed.
-    process_index, process_count: this process's slice of each global batch.
-    num_workers: decoding threads (0 = one per CPU core); ``prefetch``:
-      batches prepared ahead.
-  """
-
-  def __init__(self, reader: TripletReader, *, crop: Tuple[int, int], global_batch_size: int,
-               seed: int, process_index: int = 0, process_count: int = 1,
-               num_workers: int = 2, prefetch: int = 2):
-    if global_batch_size % process_count:
-      raise ValueError(f"batch {global_batch_size} is not divisible by {process_count} processes")
-    self.reader = reader
-    self.crop = (int(crop[0]), int(crop[1]))
-    self.global_batch_size = int(global_batch_size)
-    self.local_batch_size = self.global_batch_size // process_count
-    self.process_index = int(process_index)
-    self.seed = int(seed)
-    self.steps_per_epoch = len(reader) // self.global_batch_size
-    if self.steps_per_epoch < 1:
-      raise ValueError(f"{reader.split.name}: {len(reader)} triplets, fewer than one batch of "
-                       f"{global_batch_size}; use a smaller batch_size or more data")
-    sample_augmentation(np.random.default_rng(0), reader.height, reader.width, self.crop)
-    self.num_workers = int(num_workers) or os.cpu_count() or 1
-    self.prefetch = max(0, int(prefetch))
-    self._perm = (None, None)
-
-  def permutation(self, epoch: int) -> np.ndarray:
-    if self._perm[0] != epoch:
-      self._perm = (epoch,
-                    np.random.default_rng(self.seed + int(epoch)).permutation(len(self.reader)))
-    return self._perm[1]
-
-  def positions(self, step: int) -> Tuple[np.ndarray, np.ndarray]:
-    """(positions ``j`` in the global batch, triplet indices) of this process at ``step``."""
-    epoch, b = divmod(int(step), self.steps_per_epoch)
-    j = self.process_index * self.local_batch_size + np.arange(self.local_batch_size)
-    return j, self.permutation(epoch)[b * self.global_batch_size + j]
-
-  def sample(self, step: int, j: int, t: int) -> np.ndarray:
-    """Float32 ``[3, h, w, 3]`` augmented triplet ``t`` at position ``j`` of ``step``."""
-    rng = np.random.default_rng([self.seed, int(step), int(j)])
-    aug = sample_augmentation(rng, self.reader.height, self.reader.width, self.crop)
-    return to_float(apply_augmentation(self.reader.triplet(t), aug, self.crop))
-
-  def batch(self, step: int) -> Batch:
-    """This process's batch of ``step`` (synchronous)."""
-    j, t = self.positions(step)
-    return self._collate([self.sample(step, a, b) for a, b in zip(j, t)], t)
-
-  @staticmethod
-  def _collate(samples: Sequence[np.ndarray], t: np.ndarray) -> Batch:
-    out = as_batch(samples)
-    out["index"] = np.asarray(t, np.int32)
-    return out
-
-  def iterate(self, start_step: int, end_step: int) -> Iterator[Batch]:
-    """Batches of steps ``start_step … end_step − 1``; samples are decoded by a thread
-    pool (OpenCV and PNG decoding release the GIL), ``prefetch`` batches ahead."""
-    with concurrent.futures.ThreadPoolExecutor(self.num_workers,
-                                               thread_name_prefix="vfi_input") as pool:
-      pending = collections.deque()
-      step = int(start_step)
-      try:
-        while True:
-          while len(pending) <= self.prefetch and step < end_step:
-            j, t = self.positions(step)
-            pending.append((t, [pool.submit(self.sample, step, a, b) for a, b in zip(j, t)]))
-            step += 1
-          if not pending:
-            return
-          t, futures = pending.popleft()
-          yield self._collate([f.result() for f in futures], t)
-      finally:
-        for _, futures in pending:
-          for f in futures:
-            f.cancel()
+  key = ("vfi_train_step", size, lr, eta_min, total_steps, b1, b2, eps, wd, clip_norm, mesh)
+  return training.cached(key, build)
 
 
 # ----------------------------------------------------------------------------
 # Evaluation
 # ----------------------------------------------------------------------------
 
-_EVAL_CACHE: Dict[Tuple[str, Any], Callable] = {}
-
-
 def _eval_fn(size: str, mesh) -> Callable:
   """Jitted ``(params, batch) -> (mse of pred, mse of the neighbour average)``, each ``[B]``."""
-  key = (size, mesh)
-  if key not in _EVAL_CACHE:
+
+  def build():
     model = ifrnet.IFRNet(size)
 
     def fn(params, batch):
@@ -447,10 +161,11 @@ def _eval_fn(size: str, mesh) -> Callable:
       mse = lambda x: jnp.mean(jnp.square(x - batch["imgt"]), axis=(1, 2, 3))
       return mse(pred), mse(average)
 
-    replicated, sharded = shardings(mesh)
-    _EVAL_CACHE[key] = xla_options.jit(
-        fn, in_shardings=(replicated, sharded), out_shardings=replicated)
-  return _EVAL_CACHE[key]
+    return xla_options.jit(fn, in_shardings=(training.replicated(mesh),
+                                             training.batch_sharded(mesh)),
+                           out_shardings=training.replicated(mesh))
+
+  return training.cached(("vfi_eval", size, mesh), build)
 
 
 def psnr(mse: np.ndarray) -> np.ndarray:
@@ -458,8 +173,8 @@ def psnr(mse: np.ndarray) -> np.ndarray:
   return 10.0 * np.log10(1.0 / np.maximum(np.asarray(mse, np.float64), 1e-10))
 
 
-def evaluate_psnr(params: Any, reader: TripletReader, *, size: str, batch_size: int, mesh,
-                  max_samples: int = 0) -> Dict[str, float]:
+def evaluate_psnr(params: Any, reader: triplets.TripletReader, *, size: str, batch_size: int,
+                  mesh, max_samples: int = 0) -> Dict[str, float]:
   """PSNR of IFRNet's ``pred`` against the true middle frame, and of the neighbour average.
 
   Frames are at the reader's full size (no crop, no augmentation). The PSNR is
@@ -480,12 +195,13 @@ def evaluate_psnr(params: Any, reader: TripletReader, *, size: str, batch_size: 
   if n == 0:
     raise ValueError(f"{reader.split.name}: no triplets to evaluate")
   fn = _eval_fn(size, mesh)
-  _, sharded = shardings(mesh)
+  sharded = training.batch_sharded(mesh)
   ours, base = [], []
   for start in range(0, n, batch_size):
     idx = np.arange(start, start + batch_size)
     valid = idx < n
-    batch = as_batch([to_float(reader.triplet(t)) for t in np.where(valid, idx, 0)])
+    batch = triplets.as_batch(
+        [triplets.to_float(reader.triplet(t)) for t in np.where(valid, idx, 0)])
     batch = jax.device_put(batch, sharded)
     m_pred, m_avg = jax.device_get(fn(params, batch))
     ours.append(np.asarray(m_pred)[valid])
@@ -499,21 +215,20 @@ def evaluate_psnr(params: Any, reader: TripletReader, *, size: str, batch_size: 
 # Initialisation and data sources
 # ----------------------------------------------------------------------------
 
-_INIT_CACHE: Dict[str, Callable] = {}
-
-
 def init_params(size: str, seed: int) -> Any:
   """Fresh IFRNet parameters (PyTorch-default uniform init); independent of the input size.
 
   The draws use an ``"rbg"`` key made from ``seed``: XLA's CPU compiler needs
   about a minute for the ~100 threefry draws of IFRNet, and seconds for rbg.
   """
-  if size not in _INIT_CACHE:
+
+  def build():
     model = ifrnet.IFRNet(size)
     x = jnp.zeros((1, 16, 32, 3), jnp.float32)
     t = jnp.full((1, 1, 1, 1), EMBT, jnp.float32)
-    _INIT_CACHE[size] = xla_options.jit(lambda key: model.init(key, x, x, t)["params"])
-  return _INIT_CACHE[size](jax.random.key(int(seed), impl="rbg"))
+    return xla_options.jit(lambda key: model.init(key, x, x, t)["params"])
+
+  return training.cached(("vfi_init", size), build)(jax.random.key(int(seed), impl="rbg"))
 
 
 def _check_tree(params: Any, size: str, source: str) -> None:
@@ -639,6 +354,7 @@ def finished_run(workdir: str, config) -> Optional[Dict[str, Any]]:
   return {"state": None, "total_steps": step, "eval": ev, "weights_dir": weights}
 
 
+
 def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
               root: Optional[str] = None) -> Dict[str, Any]:
   """Pre-trains IFRNet as configured; resumes automatically from ``workdir``.
@@ -664,7 +380,7 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
     return done
   os.makedirs(workdir, exist_ok=True)
   train_split, eval_split = open_splits(config, workdir)
-  mesh = make_mesh()
+  mesh = training.make_data_mesh()
   n_dev = mesh.devices.size
   if config.data.batch_size % n_dev:
     raise ValueError(
@@ -675,30 +391,26 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
     raise ValueError(
         f"crop {crop[0]}x{crop[1]} gives the IFRNet internal size {fh}x{fw}; both must "
         f"be multiples of {ifrnet.INTERNAL_MULTIPLE}")
-  reader = TripletReader(
+  reader = triplets.TripletReader(
       train_split, config.data.height, config.data.width, cache=config.data.cache_frames)
-  data = VFIInput(reader, crop=crop, global_batch_size=config.data.batch_size, seed=config.seed,
-                  process_index=jax.process_index(), process_count=jax.process_count(),
-                  num_workers=config.data.num_workers)
+  data = triplets.VFIInput(
+      reader, crop=crop, global_batch_size=config.data.batch_size, seed=config.seed,
+      process_index=jax.process_index(), process_count=jax.process_count(),
+      num_workers=config.data.num_workers)
   total_steps = int(config.optim.total_steps) or int(config.optim.num_epochs) * data.steps_per_epoch
-  step_fn, tx, _ = jit_train_step(step_key(config, total_steps, mesh))
-  replicated, sharded = shardings(mesh)
+  step_fn, tx, _ = jit_train_step(config, total_steps, mesh)
 
+  def init():
+    params = (load_init_params(config.model.init_weights, config.model.size)
+              if config.model.init_weights else init_params(config.model.size, config.seed))
+    return create_train_state(params, tx, config.seed)
+
+  # Only shapes and dtypes matter for a restore: no weights are read or drawn.
+  template = lambda: jax.eval_shape(
+      lambda: create_train_state(init_params(config.model.size, 0), tx, 0))
   ckpt = checkpoint.Checkpointer(workdir, keep=config.keep_checkpoints)
-  latest = ckpt.latest_step()
-  checkpoint.save_config(workdir, config.to_dict(), step=latest, root=root)
-  if latest is None:
-    if config.model.init_weights:
-      params = load_init_params(config.model.init_weights, config.model.size)
-    else:
-      params = init_params(config.model.size, config.seed)
-    state = jax.device_put(create_train_state(params, tx, config.seed), replicated)
-  else:
-    # Only shapes, dtypes and shardings of the template matter.
-    template = jax.eval_shape(lambda: create_train_state(init_params(config.model.size, 0), tx, 0))
-    template = jax.tree_util.tree_map(
-        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), template)
-    state = ckpt.restore(template, latest)
+  checkpoint.save_config(workdir, config.to_dict(), step=ckpt.latest_step(), root=root)
+  state, latest = training.init_or_restore(ckpt, mesh, init, template)
   start = int(jax.device_get(state.step))
   end = total_steps if stop_at is None else min(total_steps, int(stop_at))
 
@@ -707,32 +419,20 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
                f"{data.steps_per_epoch} steps/epoch, steps {start} -> {end} of {total_steps}"
                + (f" (resumed from {latest})" if latest is not None else ""))
   try:
-    step = start
-    for local in data.iterate(start, end):
-      batch = {k: local[k] for k in ("img0", "imgt", "img1")}
-      batch = jax.tree_util.tree_map(
-          lambda x: jax.make_array_from_process_local_data(sharded, x), batch)
-      with jax.transfer_guard("disallow"):
-        state, metrics = step_fn(state, batch)
-      step += 1
-      save = step % config.checkpoint_every == 0 or step == end
-      # Steps are dispatched asynchronously; only log steps wait for the device,
-      # so only they move the progress bar (and give a true steps/s).
-      if step % config.log_every == 0 or save or step == start + 1:
-        scalars = metric_writer.to_host_scalars(metrics)
-        metric_writer.check_finite(scalars, step)
-        scalars.update(writer.progress(step, scalars["loss"]))
-        writer.write(step, scalars, prefix="train/")
-      if save:
-        ckpt.save(step, state)
+    batches = training.on_devices(data.iterate(start, end), training.batch_sharded(mesh),
+                                  keys=triplets.KEYS)
+    state, _ = training.train_loop(
+        state, batches, step_for=lambda _: (f"IFRNet-{config.model.size}", step_fn),
+        start=start, end=end, total_steps=total_steps, writer=writer, checkpointer=ckpt,
+        cadence=training.Cadence(config.log_every, config.checkpoint_every), prefix="train/")
+    step = max(start, end)
     result = {"state": state, "total_steps": total_steps, "eval": None, "weights_dir": None}
     if step < total_steps:
       return result
-    ckpt.save(step, state)
     result["weights_dir"] = _write_weights(workdir, state.params, config, step)
     writer.print(f"final IFRNet weights: {result['weights_dir']}")
     if eval_split is not None:  # every process takes part in the sharded evaluation
-      ev_reader = TripletReader(eval_split, config.data.height, config.data.width, cache=False)
+      ev_reader = triplets.TripletReader(eval_split, config.data.height, config.data.width)
       ev = evaluate_psnr(state.params, ev_reader, size=config.model.size,
                          batch_size=_round_up(config.data.eval_batch_size, n_dev), mesh=mesh,
                          max_samples=config.data.eval_max_samples)

@@ -22,6 +22,7 @@ def main(out, num_processes, process_id, port):
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax import mono_vifi  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax import training  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax.data import fake  # pylint: disable=import-outside-toplevel
 
   nets = mono_vifi.Networks.resnet18("small")
@@ -29,10 +30,10 @@ def main(out, num_processes, process_id, port):
   # first steps move each element by ±lr whatever |g| is, so float noise in
   # near-zero gradient components flips whole steps.
   tx = ts.make_optimizer(eps=1.0)
-  mesh = ts.make_data_mesh()
-  sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  mesh = training.make_data_mesh()
+  sharded = training.batch_sharded(mesh)
   state = ts.create_train_state(nets.init(jax.random.PRNGKey(0), H, W), jax.random.PRNGKey(1), tx)
-  state = ts.replicate(jax.device_get(state), mesh)
+  state = training.replicate(jax.device_get(state), mesh)
   step = ts.jit_train_step(mesh=mesh, nets=nets, tx=tx,
                            schedule=ts.step_decay_schedule(1e-4, 100, [15]))
   per_host = B // jax.process_count()
@@ -44,7 +45,7 @@ def main(out, num_processes, process_id, port):
     batch = {k: jax.make_array_from_process_local_data(sharded, v) for k, v in local.items()}
     if compiled is None:
       compiled = step.lower(state, batch).compile()
-      ts.host_barrier("compiled")
+      training.host_barrier("compiled")
     state, metrics = compiled(state, batch)
     losses.append(float(metrics["loss"]))
   # The state is replicated: every process holds the full parameters.

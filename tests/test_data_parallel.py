@@ -96,9 +96,9 @@ def test_two_devices_gather_no_activations(tmp_path):
   statistics: no activation is gathered, and each device convolves its own half of the batch."""
   code = textwrap.dedent("""
       import jax, jax.numpy as jnp
-      from mono_vifi_jax import benchmarking, mono_vifi, train_step as ts
+      from mono_vifi_jax import benchmarking, mono_vifi, training
       from mono_vifi_jax.models.resnet import ResNetEncoder
-      mesh = ts.make_data_mesh()
+      mesh = training.make_data_mesh()
       enc = ResNetEncoder()
       xs = jnp.zeros((3, 4, 32, 64, 3))
       variables = enc.init(jax.random.PRNGKey(0), xs[0], train=False)

@@ -12,7 +12,8 @@ import pytest
 
 from configs import synthetic_demo
 from mono_vifi_jax import checkpoint as ckpt_lib
-from mono_vifi_jax import export_weights, metric_writer, pretrained_io, run, trainer
+from mono_vifi_jax import export_weights, metric_writer, mono_vifi, pretrained_io, run, trainer
+from mono_vifi_jax import training
 
 WORKER = os.path.join(os.path.dirname(__file__), "resume_worker.py")
 
@@ -220,21 +221,18 @@ def test_non_finite_metric_is_named():
 
 
 def test_global_batch_keeps_every_key_the_objective_reads():
-  from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax.data import fake  # pylint: disable=import-outside-toplevel
   local = fake.random_batch(32, 64, 2)
   local["_mask"] = np.ones(2, bool)  # host-only bookkeeping is dropped
-  mesh = ts.make_data_mesh()
-  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-  out = trainer._global_batch(local, sharding)  # pylint: disable=protected-access
+  sharding = training.batch_sharded(training.make_data_mesh())
+  out = training.global_batch(local, sharding, keys=mono_vifi.BATCH_KEYS)
   assert set(out) == set(local) - {"_mask"}
   np.testing.assert_array_equal(np.asarray(out["inv_K"]), local["inv_K"])
 
 
 def test_device_batches_are_copied_one_ahead_in_order():
   """on_devices hands out every batch in order, with the next one's copy already started."""
-  from mono_vifi_jax import train_step as ts  # pylint: disable=import-outside-toplevel
-  sharding = jax.sharding.NamedSharding(ts.make_data_mesh(), jax.sharding.PartitionSpec("data"))
+  sharding = training.batch_sharded(training.make_data_mesh())
   pulled = []
 
   def host_batches():
@@ -242,7 +240,7 @@ def test_device_batches_are_copied_one_ahead_in_order():
       pulled.append(i)
       yield {"K": np.full((2, 3, 3), i, np.float32)}
 
-  out = trainer.on_devices(host_batches(), sharding)
+  out = training.on_devices(host_batches(), sharding)
   first = next(out)
   assert pulled == [0, 1]  # batch 1 is on its way while batch 0 is used
   assert isinstance(first["K"], jax.Array) and float(first["K"][0, 0, 0]) == 0

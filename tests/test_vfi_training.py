@@ -14,8 +14,8 @@ from torch_ref import torch
 
 import experiment_scripts
 
-from mono_vifi_jax import metric_writer, pretrained_io, vfi_training as vt
-from mono_vifi_jax.data import pipeline, synthetic, synthetic_tfds
+from mono_vifi_jax import metric_writer, pretrained_io, training, vfi_training as vt
+from mono_vifi_jax.data import pipeline, synthetic, synthetic_tfds, triplets
 from mono_vifi_jax.models import ifrnet
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "vfi.py"
@@ -63,7 +63,7 @@ def test_clip_matches_torch(rng):
     t[0].grad = torch.from_numpy(grads["a"].copy())
     t[1].grad = torch.from_numpy(grads["b"]["c"].copy())
     want_norm = float(torch.nn.utils.clip_grad_norm_(t, max_norm=5.0))
-    clipped, norm = vt.clip_grad_norm(jax.tree_util.tree_map(jnp.asarray, grads), 5.0)
+    clipped, norm = training.clip_grad_norm(jax.tree_util.tree_map(jnp.asarray, grads), 5.0)
     assert float(norm) == pytest.approx(want_norm, rel=1e-6)
     np.testing.assert_allclose(clipped["a"], t[0].grad.numpy(), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(clipped["b"]["c"], t[1].grad.numpy(), rtol=1e-6, atol=1e-9)
@@ -81,7 +81,7 @@ def test_adamw_clip_cosine_updates_match_torch(rng):
   opt = torch.optim.AdamW(t_params, lr=1e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-2)
   sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=1e-3)
   schedule = vt.cosine_schedule(1e-2, 1e-3, total)
-  tx = vt.make_optimizer(schedule)
+  tx = training.adamw(schedule)
   params = jax.tree_util.tree_map(jnp.asarray, init)
   opt_state = tx.init(params)
   for k in range(total):
@@ -93,7 +93,7 @@ def test_adamw_clip_cosine_updates_match_torch(rng):
     torch.nn.utils.clip_grad_norm_(t_params, max_norm=5.0)
     opt.step()
     sched.step()
-    clipped, _ = vt.clip_grad_norm(jax.tree_util.tree_map(jnp.asarray, g), 5.0)
+    clipped, _ = training.clip_grad_norm(jax.tree_util.tree_map(jnp.asarray, g), 5.0)
     updates, opt_state = tx.update(clipped, opt_state, params)
     params = jax.tree_util.tree_map(lambda p, u: p + u, params, updates)
   np.testing.assert_allclose(params["w"], t_params[0].detach().numpy(), rtol=0, atol=1e-6)
@@ -114,7 +114,7 @@ def fake_split(rng, n_frames=8, h=30, w=50):
 
 def test_reader_resizes_with_cv2_inter_linear(rng):
   split = fake_split(rng)
-  reader = vt.TripletReader(split, 16, 32)
+  reader = triplets.TripletReader(split, 16, 32)
   trip = reader.triplet(2)
   assert trip.shape == (3, 16, 32, 3) and trip.dtype == np.uint8
   for k, i in enumerate(split.triplets[2]):
@@ -125,33 +125,34 @@ def test_reader_resizes_with_cv2_inter_linear(rng):
 def test_apply_augmentation_by_hand(rng):
   frames = rng.integers(0, 256, size=(3, 10, 12, 3), dtype=np.uint8)
   crop = (4, 6)
-  plain = vt.Augmentation(y0=3, x0=5, swap_rgb=False, vflip=False, hflip=False, reverse_time=False)
+  plain = triplets.Augmentation(y0=3, x0=5, swap_rgb=False, vflip=False, hflip=False,
+                                reverse_time=False)
   base = frames[:, 3:7, 5:11]
-  np.testing.assert_array_equal(vt.apply_augmentation(frames, plain, crop), base)
+  np.testing.assert_array_equal(triplets.apply_augmentation(frames, plain, crop), base)
   cases = {"swap_rgb": base[..., ::-1], "vflip": base[:, ::-1], "hflip": base[:, :, ::-1],
            "reverse_time": base[[2, 1, 0]]}
   for field, want in cases.items():
-    aug = vt.Augmentation(**dict(vars(plain), **{field: True}))
-    np.testing.assert_array_equal(vt.apply_augmentation(frames, aug, crop), want)
-  every = vt.Augmentation(3, 5, True, True, True, True)
-  np.testing.assert_array_equal(vt.apply_augmentation(frames, every, crop),
+    aug = triplets.Augmentation(**dict(vars(plain), **{field: True}))
+    np.testing.assert_array_equal(triplets.apply_augmentation(frames, aug, crop), want)
+  every = triplets.Augmentation(3, 5, True, True, True, True)
+  np.testing.assert_array_equal(triplets.apply_augmentation(frames, every, crop),
                                 base[::-1, ::-1, ::-1, ::-1])
 
 
 def test_augmentation_draws():
   rng = np.random.default_rng(0)
-  draws = [vt.sample_augmentation(rng, 16, 32, (8, 20)) for _ in range(4000)]
+  draws = [triplets.sample_augmentation(rng, 16, 32, (8, 20)) for _ in range(4000)]
   for field, p in (("swap_rgb", 0.5), ("vflip", 0.3), ("hflip", 0.5), ("reverse_time", 0.5)):
     assert abs(np.mean([getattr(d, field) for d in draws]) - p) < 0.03
   assert {d.y0 for d in draws} == set(range(9)) and {d.x0 for d in draws} == set(range(13))
   with pytest.raises(ValueError, match="does not fit"):
-    vt.sample_augmentation(rng, 16, 32, (20, 8))
+    triplets.sample_augmentation(rng, 16, 32, (20, 8))
 
 
 def test_batches_are_deterministic_and_shard_consistently(rng):
   split = fake_split(rng, n_frames=10)
-  reader = vt.TripletReader(split, 16, 32)
-  make = lambda **kw: vt.VFIInput(reader, crop=(8, 16), global_batch_size=4, seed=7, **kw)
+  reader = triplets.TripletReader(split, 16, 32)
+  make = lambda **kw: triplets.VFIInput(reader, crop=(8, 16), global_batch_size=4, seed=7, **kw)
   data = make()
   assert data.steps_per_epoch == 2
   a, b = data.batch(3), make().batch(3)
@@ -220,14 +221,14 @@ def tiny_config(root):
 def test_train_steps_reduce_the_loss(tiny_root):
   c = tiny_config(tiny_root)
   split = pipeline.open_split(synthetic_tfds.prepare(tiny_root, "tiny").data_dir, "train")
-  data = vt.VFIInput(
-      vt.TripletReader(split, c.data.height, c.data.width),
+  data = triplets.VFIInput(
+      triplets.TripletReader(split, c.data.height, c.data.width),
       crop=(c.data.crop_height, c.data.crop_width),
       global_batch_size=c.data.batch_size,
       seed=c.seed)
-  mesh = vt.make_mesh()
-  step_fn, tx, _ = vt.jit_train_step(vt.step_key(c, c.optim.total_steps, mesh))
-  replicated, sharded = vt.shardings(mesh)
+  mesh = training.make_data_mesh()
+  step_fn, tx, _ = vt.jit_train_step(c, c.optim.total_steps, mesh)
+  replicated, sharded = training.replicated(mesh), training.batch_sharded(mesh)
   state = jax.device_put(vt.create_train_state(vt.init_params(c.model.size, 0), tx, 0), replicated)
   batch = {k: jax.device_put(v, sharded) for k, v in data.batch(0).items() if k != "index"}
   losses = []
@@ -284,7 +285,7 @@ def test_train_vfi_resumes_exactly_and_writes_weights(tiny_root, tmp_path):
 
 def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(capsys):
   seed = synthetic_tfds.TEST_SEED_OFFSET
-  reader = vt.SyntheticMidframes([seed], 3, 1, 48, 160)
+  reader = triplets.SyntheticMidframes([seed], 3, 1, 48, 160)
   assert len(reader) == 3
   scene = synthetic.make_scene(seed)
   for k, t in enumerate((2.0, 2.5, 3.0)):  # sample 2: frames 2, 2.5 and 3
@@ -316,8 +317,8 @@ def test_official_configs_and_their_step_shapes(variant, size, hw, crop, dataset
   assert (c.data.batch_size, c.optim.num_epochs, c.optim.lr, c.optim.eta_min, c.optim.weight_decay,
           c.optim.clip_norm) == (16, 150, 1e-4, 1e-5, 1e-2, 5.0)
   if variant in ("L_KITTI", "S_CS"):  # trace (no compile) one step at the official shapes
-    mesh = vt.make_mesh()
-    step_fn, tx, _ = vt.jit_train_step(vt.step_key(c, 1000, mesh))
+    mesh = training.make_data_mesh()
+    step_fn, tx, _ = vt.jit_train_step(c, 1000, mesh)
     state = jax.eval_shape(lambda: vt.create_train_state(vt.init_params(size, 0), tx, 0))
     batch = {k: jax.ShapeDtypeStruct((c.data.batch_size,) + crop + (3,), jnp.float32)
              for k in ("img0", "imgt", "img1")}

@@ -1,0 +1,244 @@
+"""The IFRNet pre-training input: frame triplets, their augmentation and the batcher.
+
+Each sample is a (prev, centre, next) triplet of a ``pipeline.FrameSplit``
+(docs/conventions.md §5); every frame is resized with OpenCV ``INTER_LINEAR`` to
+the configured ``height × width``, then, on the host in NumPy and in this
+order: a random ``crop_height × crop_width`` crop (the same window for the
+three frames), an RGB↔BGR swap (p = 0.5), a vertical flip (p = 0.3), a
+horizontal flip (p = 0.5) and a time reversal (p = 0.5, swapping prev and
+next); then ``/255``.
+
+Randomness and resume: epoch ``e = step // steps_per_epoch`` visits the
+triplets in the order ``default_rng(seed + e).permutation(N)`` (remainder
+dropped), and sample ``j`` of the global batch of step ``s`` draws its
+augmentation from ``default_rng([seed, s, j])``. A batch is therefore a pure
+function of ``(seed, step)`` (as the depth trainer's ``pipeline.TrainPipeline``),
+and restoring a checkpoint resumes the run exactly.
+
+Batches are ``{"img0", "imgt", "img1"}: float32 [B, h, w, 3]`` in [0, 1] and
+``"index"`` (int32 ``[B]`` triplet indices, host bookkeeping).
+"""
+
+import collections
+import concurrent.futures
+import dataclasses
+import os
+import types
+from typing import Dict, Iterator, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+from mono_vifi_jax.data import pipeline, synthetic
+
+Batch = Dict[str, np.ndarray]
+KEYS = ("img0", "imgt", "img1")  # what the train step reads
+
+
+class TripletReader:
+  """Triplets of a ``FrameSplit`` with every frame resized to ``height × width``.
+
+  Args:
+    split: the split.
+    height, width: frame size after ``cv2.resize(..., INTER_LINEAR)`` (the
+      reference resizes the uint8 RGB frames with OpenCV's default).
+    cache: keep resized frames in memory (for small stores: decodes each PNG once).
+  """
+
+  def __init__(self, split: pipeline.FrameSplit, height: int, width: int, cache: bool = False):
+    self.split = split
+    self.height, self.width = int(height), int(width)
+    self._cache = {} if cache else None
+
+  def __len__(self) -> int:
+    return len(self.split)
+
+  def frame(self, i: int) -> np.ndarray:
+    """uint8 ``[H, W, 3]`` RGB frame ``i`` of the store at the configured size."""
+    i = int(i)
+    if self._cache is not None and i in self._cache:
+      return self._cache[i]
+    img = np.asarray(self.split.source[i]["image"])
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+      raise ValueError(f"{self.split.name} frame {i}: image is {img.dtype} {img.shape}, "
+                       "not uint8 [h, w, 3]; rebuild the store")
+    if img.shape[:2] != (self.height, self.width):
+      img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+    if self._cache is not None:
+      self._cache[i] = img
+    return img
+
+  def triplet(self, t: int) -> np.ndarray:
+    """uint8 ``[3, H, W, 3]``: frames (prev, centre, next) of triplet ``t``."""
+    return np.stack([self.frame(i) for i in self.split.triplets[int(t)]])
+
+
+class SyntheticMidframes:
+  """Triplets ``(frame t, the exact frame at t + gap/2, frame t + gap)`` of the synthetic world.
+
+  A real video holds the middle frame only for even gaps: the teacher is
+  trained and scored on ``(t − 1, t, t + 1)``, a 2-frame gap. Mono-ViFI uses it
+  at the 1-frame gap, for the virtual frames t ± ½ between real neighbours,
+  which only the synthetic world can render exactly. Frames are rendered at
+  ``height × width`` (no resize). Stands in for a ``TripletReader`` in
+  ``vfi_training.evaluate_psnr``.
+
+  Args:
+    seeds: world seeds (``synthetic_tfds.TEST_SEED_OFFSET + i``: the test worlds).
+    frames: start frames ``t = 0 .. frames − 1`` per world.
+    gap: frames between the two neighbours (1 or 2).
+    height, width: image size.
+  """
+
+  def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int):
+    if gap <= 0:
+      raise ValueError(f"gap must be positive, got {gap}")
+    self.gap, self.height, self.width = float(gap), int(height), int(width)
+    self._scenes = [synthetic.make_scene(int(s)) for s in seeds]
+    self._starts = [(i, t) for i in range(len(self._scenes)) for t in range(int(frames))]
+    self.split = types.SimpleNamespace(
+        name=f"synthetic worlds {list(seeds)} at a {gap:g}-frame gap")
+
+  def __len__(self) -> int:
+    return len(self._starts)
+
+  def triplet(self, t: int) -> np.ndarray:
+    """uint8 ``[3, H, W, 3]``: frames (t, t + gap/2, t + gap) of sample ``t``'s world."""
+    scene_index, start = self._starts[int(t)]
+    scene = self._scenes[scene_index]
+    return np.stack([synthetic.render_frame(scene, start + k * self.gap / 2, self.height,
+                                            self.width)["image"] for k in range(3)])
+
+
+@dataclasses.dataclass(frozen=True)
+class Augmentation:
+  """One sample's augmentation: crop offset (rows ``y0``, columns ``x0``) and four coins."""
+  y0: int
+  x0: int
+  swap_rgb: bool
+  vflip: bool
+  hflip: bool
+  reverse_time: bool
+
+
+def sample_augmentation(rng: np.random.Generator, height: int, width: int,
+                        crop: Tuple[int, int]) -> Augmentation:
+  """Draws, in the reference's order: crop row, crop column, then the four coins."""
+  ch, cw = crop
+  if not (0 < ch <= height and 0 < cw <= width):
+    raise ValueError(f"crop {ch}x{cw} does not fit the {height}x{width} frames")
+  y0 = int(rng.integers(0, height - ch + 1))
+  x0 = int(rng.integers(0, width - cw + 1))
+  return Augmentation(y0, x0, swap_rgb=bool(rng.random() < 0.5), vflip=bool(rng.random() < 0.3),
+                      hflip=bool(rng.random() < 0.5), reverse_time=bool(rng.random() < 0.5))
+
+
+def apply_augmentation(frames: np.ndarray, aug: Augmentation, crop: Tuple[int, int]) -> np.ndarray:
+  """Crop, RGB↔BGR, vertical flip, horizontal flip, time reversal of ``[3, H, W, 3]`` frames."""
+  ch, cw = crop
+  out = frames[:, aug.y0:aug.y0 + ch, aug.x0:aug.x0 + cw]
+  if aug.swap_rgb:
+    out = out[..., ::-1]
+  if aug.vflip:
+    out = out[:, ::-1]
+  if aug.hflip:
+    out = out[:, :, ::-1]
+  if aug.reverse_time:
+    out = out[::-1]  # prev ↔ next; the centre stays in the middle
+  return np.ascontiguousarray(out)
+
+
+def to_float(frames: np.ndarray) -> np.ndarray:
+  """uint8 → float32 in [0, 1] (``/255`` as the reference, after augmentation)."""
+  return frames.astype(np.float32) / 255.0
+
+
+def as_batch(triplets: Sequence[np.ndarray]) -> Batch:
+  """``[3, h, w, 3]`` float triplets → ``{"img0", "imgt", "img1"}: [B, h, w, 3]``."""
+  stack = np.stack(triplets)
+  return {"img0": stack[:, 0], "imgt": stack[:, 1], "img1": stack[:, 2]}
+
+
+class VFIInput:
+  """Deterministic, resumable training batches of augmented triplets.
+
+  Args:
+    reader: the ``TripletReader`` of the training split.
+    crop: ``(crop_height, crop_width)``.
+    global_batch_size: samples per step over all processes.
+    seed: the run's seed.
+    process_index, process_count: this process's slice of each global batch.
+    num_workers: decoding threads (0 = one per CPU core); ``prefetch``:
+      batches prepared ahead.
+  """
+
+  def __init__(self, reader: TripletReader, *, crop: Tuple[int, int], global_batch_size: int,
+               seed: int, process_index: int = 0, process_count: int = 1,
+               num_workers: int = 2, prefetch: int = 2):
+    if global_batch_size % process_count:
+      raise ValueError(f"batch {global_batch_size} is not divisible by {process_count} processes")
+    self.reader = reader
+    self.crop = (int(crop[0]), int(crop[1]))
+    self.global_batch_size = int(global_batch_size)
+    self.local_batch_size = self.global_batch_size // process_count
+    self.process_index = int(process_index)
+    self.seed = int(seed)
+    self.steps_per_epoch = len(reader) // self.global_batch_size
+    if self.steps_per_epoch < 1:
+      raise ValueError(f"{reader.split.name}: {len(reader)} triplets, fewer than one batch of "
+                       f"{global_batch_size}; use a smaller batch_size or more data")
+    sample_augmentation(np.random.default_rng(0), reader.height, reader.width, self.crop)
+    self.num_workers = int(num_workers) or os.cpu_count() or 1
+    self.prefetch = max(0, int(prefetch))
+    self._perm = (None, None)
+
+  def permutation(self, epoch: int) -> np.ndarray:
+    if self._perm[0] != epoch:
+      self._perm = (epoch,
+                    np.random.default_rng(self.seed + int(epoch)).permutation(len(self.reader)))
+    return self._perm[1]
+
+  def positions(self, step: int) -> Tuple[np.ndarray, np.ndarray]:
+    """(positions ``j`` in the global batch, triplet indices) of this process at ``step``."""
+    epoch, b = divmod(int(step), self.steps_per_epoch)
+    j = self.process_index * self.local_batch_size + np.arange(self.local_batch_size)
+    return j, self.permutation(epoch)[b * self.global_batch_size + j]
+
+  def sample(self, step: int, j: int, t: int) -> np.ndarray:
+    """Float32 ``[3, h, w, 3]`` augmented triplet ``t`` at position ``j`` of ``step``."""
+    rng = np.random.default_rng([self.seed, int(step), int(j)])
+    aug = sample_augmentation(rng, self.reader.height, self.reader.width, self.crop)
+    return to_float(apply_augmentation(self.reader.triplet(t), aug, self.crop))
+
+  def batch(self, step: int) -> Batch:
+    """This process's batch of ``step`` (synchronous)."""
+    j, t = self.positions(step)
+    return self._collate([self.sample(step, a, b) for a, b in zip(j, t)], t)
+
+  @staticmethod
+  def _collate(samples: Sequence[np.ndarray], t: np.ndarray) -> Batch:
+    out = as_batch(samples)
+    out["index"] = np.asarray(t, np.int32)
+    return out
+
+  def iterate(self, start_step: int, end_step: int) -> Iterator[Batch]:
+    """Batches of steps ``start_step … end_step − 1``; samples are decoded by a thread
+    pool (OpenCV and PNG decoding release the GIL), ``prefetch`` batches ahead."""
+    with concurrent.futures.ThreadPoolExecutor(self.num_workers,
+                                               thread_name_prefix="vfi_input") as pool:
+      pending = collections.deque()
+      step = int(start_step)
+      try:
+        while True:
+          while len(pending) <= self.prefetch and step < end_step:
+            j, t = self.positions(step)
+            pending.append((t, [pool.submit(self.sample, step, a, b) for a, b in zip(j, t)]))
+            step += 1
+          if not pending:
+            return
+          t, futures = pending.popleft()
+          yield self._collate([f.result() for f in futures], t)
+      finally:
+        for _, futures in pending:
+          for f in futures:
+            f.cancel()
