@@ -6,7 +6,7 @@
 For each gap (frames between the two neighbours), it renders triplets
 ``(t, t + gap/2, t + gap)`` of the synthetic test worlds at the network size and
 prints the PSNR of IFRNet's interpolated frame and of the neighbours' average
-against the exact middle frame (``vfi_training.SyntheticMidframes``,
+against the exact middle frame (``data.triplets.SyntheticMidframes``,
 ``vfi_training.evaluate_psnr``). Gap 2 is what a real video can score (the
 teacher's training triplets); gap 1 is what Mono-ViFI asks of it (t ± ½).
 """
@@ -53,8 +53,8 @@ def main(argv=None) -> dict:
   gaps = _gaps(args.gaps)
   # pylint: disable=import-outside-toplevel
   import jax
-  from mono_vifi_jax import pretrained_io, vfi_training
-  from mono_vifi_jax.data import synthetic_tfds
+  from mono_vifi_jax import pretrained_io, training, vfi_training
+  from mono_vifi_jax.data import synthetic_tfds, triplets
   if bool(args.vfi_weights) == bool(args.random_init):
     raise ValueError("pass exactly one of --vfi_weights DIR and --random_init")
   meta = {}
@@ -68,7 +68,7 @@ def main(argv=None) -> dict:
     params = vfi_training.init_params(size, seed=0)
   height = args.height or int(meta.get("height", 64))
   width = args.width or int(meta.get("width", 192))
-  mesh = vfi_training.make_mesh()
+  mesh = training.make_data_mesh()
   batch = max(args.batch_size // mesh.devices.size, 1) * mesh.devices.size
   seeds = [synthetic_tfds.TEST_SEED_OFFSET + i for i in range(args.worlds)]
   rows = []
@@ -77,7 +77,7 @@ def main(argv=None) -> dict:
   print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8}")
   for gap in gaps:
     start = time.time()
-    reader = vfi_training.SyntheticMidframes(seeds, args.frames, gap, height, width)
+    reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width)
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
            "seconds": round(time.time() - start, 1)}
