@@ -50,6 +50,8 @@ FIELD_HELP = {
     "teacher.allow_random": "train with an untrained teacher (a smoke test only)",
     "teacher.pretrain": "with teacher.weights empty: pre-train the teacher in <workdir>/vfi first",
     "teacher.pretrain_steps": "steps of that pre-training (0: configs/vfi.py:synthetic's)",
+    "teacher.pretrain_exact_midframes": "not official: that pre-training on the built-in world's "
+                                        "exact (t, t+1/2, t+1) instead of the store's triplets",
     "teacher.eval_size": "the teacher used at evaluation (IFRNet small officially)",
     "teacher.eval_weights": "its pretrained directory (empty: the training teacher, if the size "
                             "fits)",
@@ -137,6 +139,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.teacher.allow_random = False
   c.teacher.pretrain = False
   c.teacher.pretrain_steps = 0
+  c.teacher.pretrain_exact_midframes = False
   c.teacher.eval_size = "small"
   c.teacher.eval_weights = ""
 

@@ -55,6 +55,7 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c.data.crop_height = 160  # random training crop
   c.data.crop_width = 576
   c.data.cache_frames = False  # keep resized frames in memory (small stores)
+  c.data.exact_midframes = False  # not official: train on exact (t, t+1/2, t+1) (synthetic only)
   c.data.num_workers = 0  # host decoding threads (0 = one per CPU core)
   c.data.batch_size = 16
 

@@ -356,6 +356,26 @@ def finished_run(workdir: str, config) -> Optional[Dict[str, Any]]:
 
 
 
+def training_reader(config, train_split: frame_store.FrameSplit):
+  """The training triplets: the store's (prev, centre, next), or with
+  ``config.data.exact_midframes`` (the built-in world only; not official) the
+  exact (t, t + ½, t + 1) of the same train worlds, the 1-frame gap at which
+  Mono-ViFI asks the teacher for its virtual frames, rendered at the store's size
+  and resized as its frames are."""
+  if not config.data.exact_midframes:
+    return triplets.TripletReader(train_split, config.data.height, config.data.width,
+                                  cache=config.data.cache_frames)
+  if config.data.name != "synthetic":
+    raise ValueError(f"config.data.exact_midframes needs the built-in synthetic world, not "
+                     f"data.name={config.data.name!r}: a video holds no frame between two frames")
+  from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
+  worlds = {c.name: c for c in synthetic_tfds.MonoVifiSynthetic.BUILDER_CONFIGS}
+  world = worlds[config.data.synthetic_config]
+  return triplets.SyntheticMidframes(
+      world.seeds("train"), world.frames_per_sequence - 1, 1.0, config.data.height,
+      config.data.width, render_size=(world.height, world.width))
+
+
 def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
               root: Optional[str] = None) -> Dict[str, Any]:
   """Pre-trains IFRNet as configured; resumes automatically from ``workdir``.
@@ -392,8 +412,7 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
     raise ValueError(
         f"crop {crop[0]}x{crop[1]} gives the IFRNet internal size {fh}x{fw}; both must "
         f"be multiples of {ifrnet.INTERNAL_MULTIPLE}")
-  reader = triplets.TripletReader(
-      train_split, config.data.height, config.data.width, cache=config.data.cache_frames)
+  reader = training_reader(config, train_split)
   data = triplets.VFIInput(
       reader, crop=crop, global_batch_size=config.data.batch_size, seed=config.seed,
       process_index=jax.process_index(), process_count=jax.process_count(),

@@ -308,6 +308,26 @@ def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(
   assert err == "error: pass exactly one of --vfi_weights DIR and --random_init\n"
 
 
+def test_exact_midframes_train_the_teacher_at_the_one_frame_gap(tmp_path):
+  """config.data.exact_midframes: the train worlds' exact (t, t+1/2, t+1), rendered at the
+  store's size and resized as the store's frames are; refused for a video store."""
+  c = load_config("synthetic")
+  c.data.synthetic_config = "tiny"
+  c.data.exact_midframes = True
+  reader = vt.training_reader(c, None)
+  world = {w.name: w for w in synthetic_tfds.MonoVifiSynthetic.BUILDER_CONFIGS}["tiny"]
+  assert len(reader) == world.num_train_sequences * (world.frames_per_sequence - 1)
+  trip = reader.triplet(4)  # world 1, t = 1
+  scene = synthetic.make_scene(world.seeds("train")[1])
+  for k, t in enumerate((1.0, 1.5, 2.0)):
+    img = synthetic.render_frame(scene, t, world.height, world.width)["image"]
+    want = cv2.resize(img, (c.data.width, c.data.height), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(trip[k], want)
+  c.data.name = "folder"
+  with pytest.raises(ValueError, match="exact_midframes needs the built-in synthetic world"):
+    vt.training_reader(c, None)
+
+
 @pytest.mark.parametrize("variant, size, hw, crop, dataset", [
     ("L_KITTI", "large", (192, 640), (160, 576), "kitti"),
     ("S_KITTI", "small", (192, 640), (160, 576), "kitti"),

@@ -24,7 +24,7 @@ import concurrent.futures
 import dataclasses
 import os
 import types
-from typing import Dict, Iterator, Sequence, Tuple
+from typing import Dict, Iterator, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -80,20 +80,25 @@ class SyntheticMidframes:
   trained and scored on ``(t − 1, t, t + 1)``, a 2-frame gap. Mono-ViFI uses it
   at the 1-frame gap, for the virtual frames t ± ½ between real neighbours,
   which only the synthetic world can render exactly. Frames are rendered at
-  ``height × width`` (no resize). Stands in for a ``TripletReader`` in
-  ``vfi_training.evaluate_psnr``.
+  ``height × width``, or at ``render_size`` and resized as ``TripletReader``
+  resizes a store's frames (the teacher's training on exact middle frames,
+  ``config.data.exact_midframes``, sees the store's image statistics). Stands
+  in for a ``TripletReader`` in ``vfi_training.evaluate_psnr`` and ``VFIInput``.
 
   Args:
     seeds: world seeds (``synthetic_tfds.TEST_SEED_OFFSET + i``: the test worlds).
     frames: start frames ``t = 0 .. frames − 1`` per world.
     gap: frames between the two neighbours (1 or 2).
     height, width: image size.
+    render_size: ``(height, width)`` to render at before the resize (None: no resize).
   """
 
-  def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int):
+  def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int,
+               render_size: Optional[Tuple[int, int]] = None):
     if gap <= 0:
       raise ValueError(f"gap must be positive, got {gap}")
     self.gap, self.height, self.width = float(gap), int(height), int(width)
+    self.render_size = (self.height, self.width) if render_size is None else tuple(render_size)
     self._scenes = [synthetic.make_scene(int(s)) for s in seeds]
     self._starts = [(i, t) for i in range(len(self._scenes)) for t in range(int(frames))]
     self.split = types.SimpleNamespace(
@@ -106,8 +111,13 @@ class SyntheticMidframes:
     """uint8 ``[3, H, W, 3]``: frames (t, t + gap/2, t + gap) of sample ``t``'s world."""
     scene_index, start = self._starts[int(t)]
     scene = self._scenes[scene_index]
-    return np.stack([synthetic.render_frame(scene, start + k * self.gap / 2, self.height,
-                                            self.width)["image"] for k in range(3)])
+    frames = []
+    for k in range(3):
+      img = synthetic.render_frame(scene, start + k * self.gap / 2, *self.render_size)["image"]
+      if img.shape[:2] != (self.height, self.width):
+        img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+      frames.append(img)
+    return np.stack(frames)
 
 
 @dataclasses.dataclass(frozen=True)
