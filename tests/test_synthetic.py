@@ -131,21 +131,26 @@ def test_depth_is_exact_z_depth_on_the_road():
     np.testing.assert_allclose(_backproject(frame)[..., 2], frame["depth"], rtol=1e-6)
 
 
-@pytest.mark.parametrize("seed,t", [(0, 0), (1, 5), (2, 17)])
-def test_true_depth_and_pose_explain_static_pixels(seed, t):
-  scene = synthetic.make_scene(seed)
+@pytest.mark.parametrize("family,seed,t", [("city", 0, 0), ("city", 1, 5), ("city", 2, 17),
+                                           ("open_road", 0, 3), ("alley", 1, 4),
+                                           ("highway", 2, 6), ("van", 0, 8)])
+def test_true_depth_and_pose_explain_static_pixels(family, seed, t):
+  scene = synthetic.make_scene(seed, synthetic.FAMILIES[family])
   f0 = synthetic.render_frame(scene, t, WARP_H, WARP_W)
   f1 = synthetic.render_frame(scene, t + 1, WARP_H, WARP_W)
   world0 = _to_world(f0, _backproject(f0))
   warp, ident, inside, visible = _warp_errors(f0, f1, world0)
   valid = inside & ~f0["dynamic"]
-  assert valid.mean() > 0.4
+  # The highway's frames are mostly sky and traffic.
+  assert valid.mean() > (0.25 if family == "highway" else 0.4)
   # Geometry: the reprojected points land where frame t+1 sees the same depth.
   assert np.mean(visible[valid]) > 0.85
   valid &= visible
   ratio = warp[valid].mean() / ident[valid].mean()
   assert ident[valid].mean() > 0.03  # The camera really moves.
-  assert ratio < 0.2, ratio
+  # At 2 m/frame the footprints, and so how much fine texture is faded in (the
+  # band-limiting is view-dependent), change the most between frames.
+  assert ratio < (0.25 if family == "highway" else 0.2), ratio
 
 
 def test_moving_cars_carry_their_texture():

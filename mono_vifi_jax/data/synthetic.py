@@ -18,11 +18,12 @@ Conventions:
 * Pixel centres sit at integer coordinates: pixel (row i, column j) sees the
   ray through ``(u, v) = (j, i)``, as in ``mono_vifi_jax.warp``.
 * Intrinsics imitate KITTI's normalised convention (docs/conventions.md §8) but
-  with square pixels: ``fx = fy = FOCAL_NORM * W`` (KITTI's horizontal field of
-  view, about 82 degrees), ``cx = W / 2``, ``cy = H / 2``. The normalised 4x4
-  ``K_norm`` is ``[[0.58, 0, 0.5, 0], [0, 0.58 W / H, 0.5, 0], [0, 0, 1, 0],
-  [0, 0, 0, 1]]``; multiplying row 0 by W and row 1 by H gives ``K``. At
-  640x192 this is fx = fy = 371.2, close to KITTI's 371.2 / 368.6.
+  with square pixels: ``fx = fy = focal_norm * W`` (``SceneConfig.focal_norm``,
+  by default ``FOCAL_NORM`` = 0.58: KITTI's horizontal field of view, about 82
+  degrees), ``cx = W / 2``, ``cy = H / 2``. The normalised 4x4 ``K_norm`` is
+  ``[[0.58, 0, 0.5, 0], [0, 0.58 W / H, 0.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]]``;
+  multiplying row 0 by W and row 1 by H gives ``K``. At 640x192 this is
+  fx = fy = 371.2, close to KITTI's 371.2 / 368.6.
 * ``depth`` is z-depth (the camera-frame z of the surface point), not ray
   length. Everything at z-depth ``>= BACKDROP_DEPTH`` is replaced by the
   backdrop (sky, distant skyline, haze), which is given depth
@@ -45,10 +46,23 @@ The world is laid out in order along the road from one random stream per
 object family, so what is near frame ``t`` does not depend on
 ``SceneConfig.max_frames`` (which only sets how far the world extends).
 Seeds are non-negative integers.
+
+Families of variation (docs/worlds.md): ``SceneConfig`` also sets the field of
+view (``focal_norm``), the layout (``layout``: "street" with facades, parking
+and sidewalks; "open_road" with a gravel shoulder, grass verges, trees, marker
+posts and far low buildings under hills; "alley" with tall stone facades right
+beside a narrow road), the texture family (``texture``: "urban", "stone",
+"plain", "painted"), the light (``sky``, ``exposure``, ``light_contrast``,
+``tint``), the camera height and speed, and the moving objects (cars ahead,
+oncoming lanes, slower cars overtaken on the right, pedestrians). Light stays
+constant per face orientation in every family, so brightness constancy holds.
+``FAMILIES`` names complete worlds (``"city"`` is ``SceneConfig()``, today's
+world); ``TUNING_FAMILIES`` and ``HELD_OUT_FAMILIES`` split them for tuning a
+recipe on some and reporting it on genuinely different others.
 """
 
 import dataclasses
-from typing import Dict, Optional
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -66,8 +80,8 @@ AA_PIXELS = 1.5
 MIN_PERIOD_PIXELS = 3.0
 FADE_PIXELS = 3.0
 
-# Materials of boxes.
-BUILDING, CAR_BODY, CAR_CABIN, WHEEL, POLE = range(5)
+# Materials of boxes (trunks and crowns of trees, pedestrians: not in "city").
+BUILDING, CAR_BODY, CAR_CABIN, WHEEL, POLE, BARK, FOLIAGE, PERSON = range(8)
 # Object ids of the non-box surfaces in the per-pixel id map.
 GROUND_ID, BACKDROP_ID = -1, -2
 
@@ -82,8 +96,77 @@ _CORNER_BITS = np.array([[(c >> k) & 1 for k in range(3)] for c in range(8)])
 
 
 @dataclasses.dataclass(frozen=True)
+class _Row:
+  """A row of buildings on each side: facades at ``front + [face_lo, face_hi]``
+  (``front`` = kerb line + sidewalk), heights, lengths along the road and the
+  gaps between buildings (a gap follows a building with probability
+  ``gap_prob``), all in metres."""
+  face_lo: float
+  face_hi: float
+  height_lo: float
+  height_hi: float
+  gap_prob: float
+  gap: Tuple[float, float] = (1.0, 8.0)
+  length: Tuple[float, float] = (6.0, 25.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+  """What lines the road in a ``SceneConfig.layout``.
+
+  Attributes:
+    rows: the building rows (``_Row``), nearest first; at most two.
+    kerb: a kerb and a sidewalk beyond the parking strip (else the strip is a
+      gravel shoulder and the verge beyond it grass).
+    markings: painted lane lines (centre and edge dashes, parking slots).
+    posts: ``(offset beyond the kerb line, height range, spacing range)`` of
+      the posts on each side (lamp posts, bollards, marker posts), or None.
+    post_color: RGB of the posts ("grey": a random grey per post).
+    tree_offset: range of a tree trunk's offset beyond the kerb line.
+    skyline: the backdrop below the sky: "city" blocks or "hills".
+  """
+  rows: Tuple[_Row, ...]
+  kerb: bool = True
+  markings: bool = True
+  posts: Optional[Tuple[float, Tuple[float, float], Tuple[float, float]]] = (
+      0.6, (5.0, 7.0), (15.0, 35.0))
+  post_color: Any = "grey"
+  tree_offset: Tuple[float, float] = (1.0, 2.0)
+  skyline: str = "city"
+
+
+LAYOUTS: Dict[str, _Layout] = {
+    # Today's street: two rows of facades behind parking strips and sidewalks.
+    "street": _Layout(rows=(_Row(0.0, 2.5, 5.0, 22.0, 0.45), _Row(14.0, 22.0, 10.0, 35.0, 0.3))),
+    # Fields: far, low, sparse houses; shoulder, grass, trees and marker posts.
+    "open_road": _Layout(rows=(_Row(15.0, 45.0, 3.0, 9.0, 0.9, gap=(15.0, 70.0),
+                                    length=(8.0, 18.0)),),
+                         kerb=False, posts=(0.8, (0.9, 1.2), (25.0, 50.0)),
+                         post_color=(0.92, 0.92, 0.88), tree_offset=(3.0, 14.0), skyline="hills"),
+    # Tall, nearly continuous facades at the back of a narrow sidewalk; bollards.
+    "alley": _Layout(rows=(_Row(0.0, 0.3, 12.0, 30.0, 0.08, gap=(0.8, 2.5), length=(5.0, 14.0)),
+                           _Row(10.0, 16.0, 15.0, 35.0, 0.3)),
+                     markings=False, posts=(0.35, (0.8, 1.1), (4.0, 10.0))),
+}
+TEXTURES = ("urban", "stone", "plain", "painted")
+
+# Skies: horizon and zenith colours (None: the seed's day sky), cloud colour,
+# cloud cover bias (more is cloudier) and the colour of the distant skyline.
+_SKIES = {
+    "day": (None, None, (0.95, 0.95, 0.97), 0.2, (0.42, 0.45, 0.52)),
+    "dusk": ((1.0, 0.62, 0.36), (0.24, 0.22, 0.45), (0.9, 0.5, 0.42), 0.0, (0.17, 0.14, 0.22)),
+    "overcast": ((0.8, 0.81, 0.83), (0.66, 0.68, 0.72), (0.88, 0.88, 0.9), 0.6,
+                 (0.5, 0.52, 0.56)),
+}
+SKIES = tuple(_SKIES)
+
+
+@dataclasses.dataclass(frozen=True)
 class SceneConfig:
   """Parameters of the procedural world (lengths in metres, time in frames).
+
+  The defaults are today's world, the "city" family; ``FAMILIES`` holds the
+  others.
 
   Attributes:
     max_frames: the world is laid out for frames ``t <= max_frames``.
@@ -91,16 +174,43 @@ class SceneConfig:
     speed: mean forward speed per frame; each sequence draws its own in
       ``speed * [1 - speed_jitter, 1 + speed_jitter]``.
     speed_jitter: relative spread of the per-sequence speed.
-    lane_x: lateral position of the camera's lane centre (right lane).
+    lane_x: lateral position of the camera's lane centre (right lane; 0 drives
+      on the centre line, e.g. in an alley). Lanes are ``2 * lane_x`` wide.
     lateral_amp, bounce_amp: amplitudes of the lateral sway and the vertical
       bounce of the camera.
     yaw_amp_deg, pitch_amp_deg, roll_amp_deg: rotation wobble amplitudes.
-    road_half_width: half width of the two driving lanes.
-    parking_width: width of the parking strip on each side of the lanes.
-    sidewalk_width: width of the sidewalk between parking strip and facades.
+    road_half_width: half width of the driving lanes.
+    parking_width: width of the parking strip (a gravel shoulder on an
+      "open_road") on each side of the lanes.
+    sidewalk_width: width of the sidewalk between parking strip and facades
+      (on an "open_road": of the verge before the building row's offsets).
     parked_prob: probability that a parking slot holds a car.
-    moving_every: mean number of frames between oncoming cars passing.
+    moving_every: mean number of frames between oncoming cars passing, per
+      oncoming lane (``<= 0``: none).
     num_ahead: number of cars driving ahead of the camera in its lane.
+    focal_norm: ``fx / W`` (= ``fy / W``, square pixels): the field of view;
+      the horizontal one is ``2 atan(1 / (2 focal_norm))`` (0.58: 82 degrees).
+    layout: what lines the road, a ``LAYOUTS`` key: "street", "open_road" or
+      "alley" (module docstring).
+    texture: the texture family of facades and ground, one of ``TEXTURES``:
+      "urban" (plaster, brick, glass, asphalt, tiles), "stone" (ashlar blocks,
+      cobbles, flagstones), "plain" (weak, low-contrast texture: a hard case)
+      or "painted" (saturated murals, coloured tiles and markings).
+    sky: the backdrop's light, one of ``SKIES``: "day", "dusk", "overcast".
+    exposure: global gain on linear RGB (surfaces and sky) before 8-bit
+      quantisation.
+    light_contrast: scales the per-face-orientation brightness away from (> 1)
+      or toward (< 1) one: ``1 + light_contrast * (light - 1)``, floored at
+      0.05. The road and other up-facing faces stay at 1.
+    tint: RGB gain of the light on surfaces (not the sky).
+    ahead_speed: range of the speeds of the cars ahead, relative to the
+      camera's; above 1, so that they are never caught up.
+    oncoming_lanes: oncoming lanes, centred at ``-(2 k + 1) lane_x``.
+    overtake_every: mean frames between passing slower cars in the lane right
+      of the camera's (centre ``3 lane_x``; ``<= 0``: none).
+    walker_every: mean distance between pedestrians on each side (``<= 0``:
+      none); they walk along the road at 0.06 to 0.16 m/frame.
+    tree_every: mean distance between trees on each side (``<= 0``: none).
   """
   max_frames: int = 1000
   camera_height: float = 1.65
@@ -118,6 +228,45 @@ class SceneConfig:
   parked_prob: float = 0.65
   moving_every: float = 30.0
   num_ahead: int = 1
+  focal_norm: float = FOCAL_NORM
+  layout: str = "street"
+  texture: str = "urban"
+  sky: str = "day"
+  exposure: float = 1.0
+  light_contrast: float = 1.0
+  tint: Tuple[float, float, float] = (1.0, 1.0, 1.0)
+  ahead_speed: Tuple[float, float] = (1.1, 1.35)
+  oncoming_lanes: int = 1
+  overtake_every: float = 0.0
+  walker_every: float = 0.0
+  tree_every: float = 0.0
+
+  def __post_init__(self):
+    for field, value, known in (("layout", self.layout, tuple(LAYOUTS)),
+                                ("texture", self.texture, TEXTURES), ("sky", self.sky, SKIES)):
+      if value not in known:
+        raise ValueError(f"SceneConfig.{field}={value!r} is unknown; known: {', '.join(known)}")
+    if not self.focal_norm > 0 or not self.exposure > 0 or self.light_contrast < 0:
+      raise ValueError(f"SceneConfig: focal_norm ({self.focal_norm}) and exposure "
+                       f"({self.exposure}) must be > 0, light_contrast ({self.light_contrast}) "
+                       ">= 0")
+    if len(self.tint) != 3 or min(self.tint) < 0:
+      raise ValueError(f"SceneConfig.tint={self.tint!r}: expected three gains >= 0")
+    if not 1.0 < self.ahead_speed[0] <= self.ahead_speed[1]:
+      raise ValueError(f"SceneConfig.ahead_speed={self.ahead_speed!r}: expected (lo, hi) with "
+                       "1 < lo <= hi (cars ahead slower than the camera would be driven into)")
+    lanes = 2 * self.oncoming_lanes * self.lane_x
+    if self.moving_every > 0 and (self.lane_x < 1.2 or lanes > self.road_half_width + 1e-9):
+      raise ValueError(f"SceneConfig: {self.oncoming_lanes} oncoming lane(s) of width "
+                       f"{2 * self.lane_x:g} m do not fit left of the camera's lane (lane_x="
+                       f"{self.lane_x:g}, road_half_width={self.road_half_width:g}); set "
+                       "moving_every=0 for no oncoming cars")
+    if self.overtake_every > 0 and 4 * self.lane_x > self.road_half_width + 1e-9:
+      raise ValueError(f"SceneConfig: overtake_every needs a lane right of the camera's: "
+                       f"road_half_width >= 4 lane_x = {4 * self.lane_x:g} m")
+    if self.parked_prob > 0 and self.parking_width < 1.9:
+      raise ValueError(f"SceneConfig: parked cars (parked_prob={self.parked_prob:g}) need "
+                       f"parking_width >= 1.9 m, got {self.parking_width:g}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,17 +278,18 @@ class Scene:
     config: its ``SceneConfig``.
     box_min, box_max: ``[N, 3]`` corners of axis-aligned boxes at ``t = 0``.
     box_velocity: ``[N, 3]`` velocity (m/frame); nonzero for moving cars.
-    box_material: ``[N]`` one of BUILDING, CAR_BODY, CAR_CABIN, WHEEL, POLE.
+    box_material: ``[N]`` one of BUILDING, CAR_BODY, CAR_CABIN, WHEEL, POLE,
+      BARK, FOLIAGE, PERSON.
     box_colors: ``[N, 2, 3]`` two RGB colours in [0, 1] per box.
     box_params: ``[N, 3]`` material parameters (buildings: window spacing,
-      floor height, brick flag).
+      floor height, brick flag; pedestrians: height).
     box_seed: ``[N]`` uint32 texture seed per box.
     box_moving: ``[N]`` bool, whether the box moves.
     camera: ``[6, 2, 3]`` camera wobble: for x, y, z, yaw, pitch and roll, two
       sinusoids' (amplitude, period in frames, phase); see ``camera_pose``.
     speed: forward speed of this sequence (m/frame).
-    palette: ``[6, 3]`` scene colours (asphalt, parking, kerb, sidewalk, sky
-      horizon, sky zenith).
+    palette: ``[8, 3]`` scene colours (asphalt, parking, kerb, sidewalk, sky
+      horizon, sky zenith, grass, gravel).
   """
   seed: int
   config: SceneConfig
@@ -156,17 +306,21 @@ class Scene:
   palette: np.ndarray
 
 
-def intrinsics(height: int, width: int):
+def intrinsics(height: int, width: int, focal_norm: float = FOCAL_NORM):
   """KITTI-style intrinsics with square pixels.
+
+  Args:
+    height, width: image size in pixels.
+    focal_norm: ``fx / W`` (a scene's ``SceneConfig.focal_norm``).
 
   Returns:
     ``(K, K_norm)``: ``[3, 3]`` float32 pixel intrinsics (fx = fy =
-    FOCAL_NORM * W, cx = W / 2, cy = H / 2) and the ``[4, 4]`` float32
+    focal_norm * W, cx = W / 2, cy = H / 2) and the ``[4, 4]`` float32
     normalised matrix (row 0 divided by W, row 1 by H), KITTI's layout.
   """
   k_norm = np.eye(4, dtype=np.float32)
-  k_norm[0, 0] = FOCAL_NORM
-  k_norm[1, 1] = FOCAL_NORM * width / height
+  k_norm[0, 0] = focal_norm
+  k_norm[1, 1] = focal_norm * width / height
   k_norm[0, 2] = k_norm[1, 2] = 0.5
   k = k_norm[:3, :3].copy()
   k[0] *= width
@@ -213,10 +367,11 @@ class _Boxes:
     return length
 
 
-def _building_row(boxes, rng, side, face_lo, face_hi, height_lo, height_hi, z_lo, z_hi, gap_prob):
+def _building_row(boxes, rng, side, face_lo, face_hi, height_lo, height_hi, z_lo, z_hi, gap_prob,
+                  gap=(1.0, 8.0), length_range=(6.0, 25.0)):
   z = z_lo - rng.uniform(0.0, 10.0)
   while z < z_hi:
-    length = rng.uniform(6.0, 25.0)
+    length = rng.uniform(*length_range)
     face = rng.uniform(face_lo, face_hi)
     height = rng.uniform(height_lo, height_hi)
     x0, x1 = (face, face + 12.0) if side > 0 else (-face - 12.0, -face)
@@ -226,13 +381,78 @@ def _building_row(boxes, rng, side, face_lo, face_hi, height_lo, height_hi, z_lo
     params = (rng.uniform(1.8, 3.6), rng.uniform(2.8, 3.6), float(rng.uniform() < 0.5))
     boxes.add((x0, -height, z), (x1, 0.0, z + length), BUILDING, (wall, accent), params,
               seed=int(rng.integers(1 << 31)))
-    z += length + (rng.uniform(1.0, 8.0) if rng.uniform() < gap_prob else 0.0)
+    z += length + (rng.uniform(*gap) if rng.uniform() < gap_prob else 0.0)
+
+
+def _trees(boxes, rng, side, cfg, layout, curb, z_lo, z_hi):
+  """Trees of a trunk box and a crown box, ``cfg.tree_every`` apart on average."""
+  z = z_lo + rng.uniform(0.0, cfg.tree_every)
+  while z < z_hi:
+    offset = rng.uniform(*layout.tree_offset)
+    x = side * (curb + offset)
+    trunk_w, trunk_h = rng.uniform(0.25, 0.45), rng.uniform(1.8, 3.2)
+    # Crowns may reach over a parking strip or shoulder, never over the lanes.
+    half_x = max(min(rng.uniform(1.2, 2.6), curb + offset - cfg.road_half_width - 0.3), trunk_w)
+    half_z, crown_h = rng.uniform(1.2, 2.6), rng.uniform(2.5, 5.5)
+    bark = _hsv(rng.uniform(0.05, 0.1), rng.uniform(0.3, 0.6), rng.uniform(0.2, 0.4))
+    leaf = _hsv(rng.uniform(0.2, 0.33), rng.uniform(0.45, 0.8), rng.uniform(0.25, 0.5))
+    leaf2 = _hsv(rng.uniform(0.12, 0.3), rng.uniform(0.4, 0.7), rng.uniform(0.4, 0.7))
+    seed = int(rng.integers(1 << 31))
+    half_w = trunk_w / 2
+    boxes.add((x - half_w, -trunk_h, z - half_w), (x + half_w, 0.0, z + half_w), BARK,
+              (bark, tuple(0.6 * np.array(bark))), seed=seed)
+    boxes.add((x - half_x, -trunk_h - crown_h, z - half_z), (x + half_x, -trunk_h + 0.3, z + half_z),
+              FOLIAGE, (leaf, leaf2), seed=seed + 1)
+    z += rng.uniform(0.4, 1.6) * cfg.tree_every
+
+
+def _walkers(boxes, rng, side, cfg, layout, curb, z_lo, z_hi):
+  """Pedestrians (one box each) walking along the road on a sidewalk or verge."""
+  z = z_lo + rng.exponential(cfg.walker_every)
+  while z < z_hi:
+    if layout.kerb:
+      x = side * (curb + 0.3 + rng.uniform(0.25, max(0.3, cfg.sidewalk_width - 0.55)))
+    else:
+      x = side * (curb + rng.uniform(0.8, 2.5))
+    v = rng.uniform(0.06, 0.16) * (1.0 if rng.uniform() < 0.5 else -1.0)
+    height, width = rng.uniform(1.55, 1.9), rng.uniform(0.42, 0.55)
+    shirt = _hsv(rng.uniform(), rng.uniform(0.2, 0.8), rng.uniform(0.3, 0.9))
+    trousers = _hsv(rng.uniform(0.55, 0.7), rng.uniform(0.1, 0.5), rng.uniform(0.12, 0.45))
+    boxes.add((x - width / 2, -height, z), (x + width / 2, 0.0, z + 0.32), PERSON,
+              (shirt, trousers), (height, 0.0, 0.0), velocity=(0.0, 0.0, v),
+              seed=int(rng.integers(1 << 31)))
+    z += 0.5 + rng.exponential(cfg.walker_every)
+
+
+def _oncoming(boxes, rng, x_lane, speed, cfg):
+  """Oncoming cars in the lane centred at ``x_lane``; ``t_meet`` is when one passes."""
+  v_on = speed * rng.uniform(0.6, 1.2)
+  t_meet = rng.uniform(5.0, 0.7 * cfg.moving_every)
+  while t_meet < cfg.max_frames + BACKDROP_DEPTH / (speed + v_on):
+    # The car's rear meets the camera at t_meet: z_rear(t) = z0 - v_on t.
+    boxes.car(rng, x_lane + rng.uniform(-0.2, 0.2), t_meet * (speed + v_on),
+              velocity=(0.0, 0.0, -v_on))
+    t_meet += max(rng.exponential(cfg.moving_every), 6.0)
+
+
+def _overtaken(boxes, rng, speed, cfg):
+  """Slower cars in the lane right of the camera's, which the camera passes."""
+  v_slow = speed * rng.uniform(0.5, 0.8)
+  rel = speed - v_slow
+  t_meet = rng.uniform(-12.0, cfg.overtake_every)
+  while t_meet < cfg.max_frames + BACKDROP_DEPTH / rel:
+    # The camera reaches the car's rear at t_meet: z_rear(t) = z0 + v_slow t.
+    boxes.car(rng, 3 * cfg.lane_x + rng.uniform(-0.2, 0.2), t_meet * rel,
+              velocity=(0.0, 0.0, v_slow))
+    t_meet += max(rng.exponential(cfg.overtake_every), 8.0 / rel)
 
 
 def make_scene(seed: int, config: Optional[SceneConfig] = None) -> Scene:
   """Lays out a deterministic world for ``seed`` (see module docstring)."""
   cfg = config or SceneConfig()
+  layout = LAYOUTS[cfg.layout]
   streams = [np.random.default_rng([seed, k]) for k in range(16)]
+  extra = lambda k: np.random.default_rng([seed, 16 + k])  # Object kinds the city lacks.
   cam_rng = streams[0]
   speed = cfg.speed * cam_rng.uniform(1 - cfg.speed_jitter, 1 + cfg.speed_jitter)
   z_lo = -30.0
@@ -241,9 +461,9 @@ def make_scene(seed: int, config: Optional[SceneConfig] = None) -> Scene:
   curb = cfg.road_half_width + cfg.parking_width
   front = curb + cfg.sidewalk_width
   for k, side in enumerate((-1.0, 1.0)):
-    _building_row(boxes, streams[1 + k], side, front, front + 2.5, 5.0, 22.0, z_lo, z_hi, 0.45)
-    _building_row(boxes, streams[3 + k], side, front + 14.0, front + 22.0, 10.0, 35.0, z_lo, z_hi,
-                  0.3)
+    for r, row in enumerate(layout.rows):  # At most two rows (streams 1 to 4).
+      _building_row(boxes, streams[1 + 2 * r + k], side, front + row.face_lo, front + row.face_hi,
+                    row.height_lo, row.height_hi, z_lo, z_hi, row.gap_prob, row.gap, row.length)
     rng = streams[5 + k]  # Parked cars, in slots along the parking strip.
     z = z_lo + rng.uniform(0.0, 6.0)
     while z < z_hi:
@@ -252,27 +472,34 @@ def make_scene(seed: int, config: Optional[SceneConfig] = None) -> Scene:
         z += boxes.car(rng, x_center, z) + rng.uniform(0.8, 3.0)
       else:
         z += rng.uniform(4.0, 8.0)
-    rng = streams[7 + k]  # Lamp posts on the sidewalk.
-    z = z_lo + rng.uniform(0.0, 30.0)
-    while z < z_hi:
-      x = side * (curb + 0.6)
-      grey = rng.uniform(0.25, 0.6)
-      boxes.add((x - 0.1, -rng.uniform(5.0, 7.0), z), (x + 0.1, 0.0, z + 0.2), POLE,
-                ((grey, grey, grey * 1.05), (0.9, 0.9, 0.8)), seed=int(rng.integers(1 << 31)))
-      z += rng.uniform(15.0, 35.0)
+    if layout.posts is not None:
+      rng = streams[7 + k]  # Lamp posts on the sidewalk (bollards, marker posts).
+      offset, height, spacing = layout.posts
+      z = z_lo + rng.uniform(0.0, 30.0)
+      while z < z_hi:
+        x = side * (curb + offset)
+        grey = rng.uniform(0.25, 0.6)
+        colors = (((grey, grey, grey * 1.05) if layout.post_color == "grey" else layout.post_color),
+                  (0.9, 0.9, 0.8))
+        boxes.add((x - 0.1, -rng.uniform(*height), z), (x + 0.1, 0.0, z + 0.2), POLE,
+                  colors, seed=int(rng.integers(1 << 31)))
+        z += rng.uniform(*spacing)
+    if cfg.tree_every > 0:
+      _trees(boxes, extra(k), side, cfg, layout, curb, z_lo, z_hi)
+    if cfg.walker_every > 0:
+      # Pedestrians walk toward the camera from up to 0.16 m/frame * max_frames beyond z_hi.
+      _walkers(boxes, extra(2 + k), side, cfg, layout, curb, z_lo, z_hi + 0.16 * cfg.max_frames)
   rng = streams[9]  # Cars ahead in the camera's lane, driving away (never caught up).
   z = rng.uniform(10.0, 25.0)
   for _ in range(cfg.num_ahead):
-    v = speed * rng.uniform(1.1, 1.35)
+    v = speed * rng.uniform(*cfg.ahead_speed)
     z += boxes.car(rng, cfg.lane_x, z, velocity=(0.0, 0.0, v)) + rng.uniform(8.0, 25.0)
-  rng = streams[10]  # Oncoming cars in the left lane; t_meet is when they pass.
-  v_on = speed * rng.uniform(0.6, 1.2)
-  t_meet = rng.uniform(5.0, 0.7 * cfg.moving_every)
-  while t_meet < cfg.max_frames + BACKDROP_DEPTH / (speed + v_on):
-    # The car's rear meets the camera at t_meet: z_rear(t) = z0 - v_on t.
-    boxes.car(rng, -cfg.lane_x + rng.uniform(-0.2, 0.2), t_meet * (speed + v_on),
-              velocity=(0.0, 0.0, -v_on))
-    t_meet += max(rng.exponential(cfg.moving_every), 6.0)
+  if cfg.moving_every > 0:  # Oncoming cars, lane k centred at -(2k + 1) lane_x.
+    for k in range(cfg.oncoming_lanes):
+      _oncoming(boxes, streams[10] if k == 0 else extra(4 + k), -(2 * k + 1) * cfg.lane_x, speed,
+                cfg)
+  if cfg.overtake_every > 0:
+    _overtaken(boxes, extra(8), speed, cfg)
   lo, hi, vel, mat, col, prm, sd = zip(*boxes.rows)
   # Camera wobble: per degree of freedom two sinusoids (amplitude, period, phase).
   amps = np.array([cfg.lateral_amp, cfg.bounce_amp, 0.4 * speed, np.deg2rad(cfg.yaw_amp_deg),
@@ -288,6 +515,13 @@ def make_scene(seed: int, config: Optional[SceneConfig] = None) -> Scene:
       _hsv(cam_rng.uniform(0.05, 0.15), cam_rng.uniform(0.05, 0.25), cam_rng.uniform(0.55, 0.75)),
       [0.78, 0.82, 0.86], _hsv(cam_rng.uniform(0.55, 0.62), cam_rng.uniform(0.3, 0.6), 0.85)])
   palette[:3] *= cam_rng.uniform(0.85, 1.15)
+  rng = streams[11]  # Grass and gravel (not in "city").
+  palette = np.concatenate([palette, [
+      _hsv(rng.uniform(0.2, 0.3), rng.uniform(0.45, 0.7), rng.uniform(0.32, 0.5)),
+      _hsv(rng.uniform(0.06, 0.12), rng.uniform(0.08, 0.25), rng.uniform(0.45, 0.6))]])
+  horizon, zenith = _SKIES[cfg.sky][:2]
+  if horizon is not None:
+    palette[4], palette[5] = horizon, zenith
   return Scene(seed=int(seed), config=cfg, box_min=np.array(lo, np.float64),
                box_max=np.array(hi, np.float64), box_velocity=np.array(vel, np.float64),
                box_material=np.array(mat, np.int32), box_colors=np.array(col, np.float64),
@@ -464,51 +698,256 @@ def _pole(s, q, fs, fq, seed, colors, params):
   return colors[:, 0] * shade[:, None]
 
 
+def _hsv_rows(h, s, v):
+  """Vectorised ``_hsv``: [n] arrays in [0, 1] to [n, 3] RGB."""
+  i = np.floor(h * 6.0).astype(np.int64) % 6
+  f = h * 6.0 - np.floor(h * 6.0)
+  p, q, r = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+  table = np.stack([np.stack(c, -1) for c in ((v, r, p), (q, v, p), (p, v, r), (p, q, v),
+                                               (r, p, v), (v, p, q))], 1)  # [n, 6, 3]
+  return table[np.arange(h.size), i]
+
+
+def _windows(s, q, fs, fq, win_period, floor_h, duty=0.5):
+  """Window panes (1 inside a pane) on the floors above the ground floor."""
+  return (_pulse(s - 0.3 * win_period, win_period, duty, fs)
+          * _pulse(q - 0.6, floor_h, 0.55, fq) * _step(q, floor_h, fq))
+
+
+def _building_stone(s, q, fs, fq, seed, colors, params):
+  """Ashlar: staggered 0.8 x 0.45 m blocks with mortar joints, a tone per block,
+  weathering; deep dark windows; wooden doors on the ground floor."""
+  fp = np.maximum(fs, fq)
+  win_period, floor_h = 1.3 * params[:, 0], params[:, 1]
+  row = np.floor(q / 0.45)
+  s_block = s + 0.4 * (row % 2)
+  joints = _pulse(q, 0.45, 0.88, fq) * _pulse(s_block, 0.8, 0.93, fs)
+  tone = _cells(s_block * (0.45 / 0.8), q, 0.45, seed, fp)
+  weather = _fbm(s, q, fp, seed + np.uint32(3), 0.4, 8)
+  stone = 0.45 * colors[:, 0] + np.array([0.36, 0.33, 0.29])
+  col = stone * ((0.5 + 0.5 * joints) * (0.7 + 0.6 * tone) * (1.0 + 0.9 * weather))[:, None]
+  glass = np.array([0.08, 0.09, 0.11]) * (1.0 + 2.5 * _fbm(s, 0.3 * q, fp, seed + np.uint32(5),
+                                                          0.5, 6))[:, None]
+  col = _mix(col, glass, _windows(s, q, fs, fq, win_period, floor_h, 0.4))
+  doors = _pulse(s - 1.0, 4.0, 0.3, fs) * (1 - _step(q, 2.2, fq))
+  planks = colors[:, 1] * 0.55 * (0.7 + 0.3 * _pulse(s, 0.18, 0.8, fs)
+                                  + 0.5 * _fbm(3.0 * s, 0.3 * q, fp, seed, 1.0, 5))[:, None]
+  return _mix(col, planks, doors)
+
+
+def _building_painted(s, q, fs, fq, seed, colors, params):
+  """Murals: diagonal stripes, blobs and tiles in three saturated colours per
+  building; half the buildings keep a grid of framed windows."""
+  fp = np.maximum(fs, fq)
+  zero = np.zeros(s.shape, np.int64)
+  hues = [_hash(zero + k, zero, seed) for k in range(3)]
+  paints = [_hsv_rows(h, np.full(h.shape, 0.85), np.full(h.shape, 0.92 - 0.25 * k))
+            for k, h in enumerate(hues)]
+  stripes = _pulse(s + 0.7 * q, 2.4, 0.5, fs + 0.7 * fq)
+  col = _mix(paints[0], paints[1], stripes)
+  blobs = _fbm(s, q, fp, seed + np.uint32(1), 0.3, 3)
+  col = _mix(col, paints[2], _step(blobs, 0.08, 1.5 * fp))
+  tiles = _cells(s, q, 0.6, seed + np.uint32(2), fp)
+  col = col * (0.75 + 0.5 * tiles + 0.6 * _fbm(s, q, fp, seed + np.uint32(4), 1.5, 5))[:, None]
+  win_period, floor_h, framed = params[:, 0], params[:, 1], params[:, 2]
+  windows = _windows(s, q, fs, fq, win_period, floor_h) * framed
+  frames = _pulse(s - 0.3 * win_period + 0.1, win_period, 0.5 + 0.2 / win_period, fs)
+  frames = frames * _pulse(q - 0.5, floor_h, 0.55 + 0.2 / floor_h, fq) * _step(q, floor_h, fq)
+  col = _mix(col, np.array([0.95, 0.95, 0.92]), frames * framed)
+  glass = np.array([0.1, 0.12, 0.16]) * (1.0 + 2.0 * _fbm(s, 0.2 * q, fp, seed + np.uint32(5),
+                                                         0.4, 6))[:, None]
+  return _mix(col, glass, windows)
+
+
+def _building_plain(s, q, fs, fq, seed, colors, params):
+  """Smooth plaster with weak, coarse blotches and faint windows (a hard case)."""
+  fp = np.maximum(fs, fq)
+  col = colors[:, 0] * (1.0 + 0.3 * _fbm(s, q, fp, seed, 0.2, 4))[:, None]
+  windows = _windows(s, q, fs, fq, params[:, 0], params[:, 1])
+  return _mix(col, 0.85 * col, windows)
+
+
+def _bark(s, q, fs, fq, seed, colors, params):
+  fp = np.maximum(fs, fq)
+  streaks = _fbm(6.0 * s, 0.5 * q, np.maximum(6.0 * fs, 0.5 * fq), seed, 1.0, 6)
+  return colors[:, 0] * (1.0 + 1.2 * streaks + 0.4 * _fbm(s, q, fp, seed + np.uint32(1), 2.0,
+                                                          4))[:, None]
+
+
+def _foliage(s, q, fs, fq, seed, colors, params):
+  """Leaf clumps in two greens with dark gaps between them."""
+  fp = np.maximum(fs, fq)
+  clumps = _fbm(s, q, fp, seed, 0.8, 8)
+  col = _mix(colors[:, 0], colors[:, 1], np.clip(0.5 + 2.0 * clumps, 0.0, 1.0))
+  tone = _cells(s, q, 0.3, seed + np.uint32(1), fp)
+  return col * np.maximum(0.55 + 1.4 * clumps + 0.5 * (tone - 0.5), 0.1)[:, None]
+
+
+def _person(s, q, fs, fq, seed, colors, params):
+  """Trousers below 0.85 m, a shirt above, a head in the top 0.25 m."""
+  fp = np.maximum(fs, fq)
+  col = _mix(colors[:, 1], colors[:, 0], _step(q, 0.85, fq))
+  col = _mix(col, np.array([0.72, 0.55, 0.45]), _step(q, params[:, 0] - 0.25, fq))
+  return col * (1.0 + 0.8 * _fbm(s, q, fp, seed, 3.0, 4))[:, None]
+
+
 _MATERIALS = {BUILDING: _building, CAR_BODY: _car_body, CAR_CABIN: _car_cabin, WHEEL: _wheel,
-              POLE: _pole}
+              POLE: _pole, BARK: _bark, FOLIAGE: _foliage, PERSON: _person}
+# Facade material per texture family (the other materials are shared).
+_FACADES = {"urban": _building, "stone": _building_stone, "painted": _building_painted,
+            "plain": _building_plain}
+# "plain" keeps this fraction of the other materials' texture, around their
+# base colour (the glass colour for cabins, else the first colour).
+_PLAIN_CONTRAST = 0.35
 
 
-def _ground(scene, x, z, fx, fz):
-  """Road (asphalt, lane markings), parking strips, kerb and paved sidewalk."""
-  cfg, pal = scene.config, scene.palette
-  seed = np.full(x.shape, scene.seed, np.uint32)
-  ax, fp = np.abs(x), np.maximum(fx, fz)
-  grit = _fbm(x, z, fp, seed, 0.25, 9)
-  # Tyre streaks: stretched along the road, so filtered with the z footprint scaled.
-  streaks = _fbm(1.5 * x, 0.1 * z, np.maximum(1.5 * fx, 0.1 * fz), seed + np.uint32(1), 1.0, 4)
-  patches = _fbm(x, z, fp, seed + np.uint32(2), 0.08, 2)
-  asphalt = (1.0 + 1.3 * grit + 0.5 * streaks + 0.8 * patches)[:, None]
-  lanes = pal[0] * asphalt
-  parking = pal[1] * asphalt
+def _cobbles(x, z, fx, fz, fp, seed, size):
+  """Staggered square setts of ``size`` metres: joints and one tone per sett."""
+  row = np.floor(z / size)
+  x_sett = x + 0.5 * size * (row % 2)
+  joints = _pulse(z, size, 0.84, fz) * _pulse(x_sett, size, 0.84, fx)
+  return joints, _cells(x_sett, z, size, seed, fp)
+
+
+def _road(scene, x, z, fx, fz, fp, seed, grit):
+  """Colours [n, 3] of the driving lanes and of the parking strip or shoulder."""
+  cfg, pal, tex = scene.config, scene.palette, scene.config.texture
+  if tex == "stone":
+    joints, tone = _cobbles(x, z, fx, fz, fp, seed + np.uint32(6), 0.24)
+    big = _cells(x, z, 1.1, seed + np.uint32(7), fp)
+    sett = (0.45 + 0.55 * joints) * (0.7 + 0.45 * tone + 0.25 * big) * (1.0 + 0.9 * grit)
+    lanes = (pal[0] * np.array([1.25, 1.15, 1.0])) * sett[:, None]
+  elif tex == "plain":
+    lanes = pal[0] * (1.0 + 0.25 * grit + 0.2 * _fbm(x, z, fp, seed + np.uint32(2), 0.08,
+                                                     2))[:, None]
+  else:
+    # Tyre streaks: stretched along the road, so filtered with the z footprint scaled.
+    streaks = _fbm(1.5 * x, 0.1 * z, np.maximum(1.5 * fx, 0.1 * fz), seed + np.uint32(1), 1.0, 4)
+    patches = _fbm(x, z, fp, seed + np.uint32(2), 0.08, 2)
+    asphalt = (1.0 + 1.3 * grit + 0.5 * streaks + 0.8 * patches)[:, None]
+    lanes = pal[0] * asphalt
+    if LAYOUTS[cfg.layout].kerb:
+      return lanes, pal[1] * asphalt
+  if LAYOUTS[cfg.layout].kerb:
+    return lanes, (pal[1] / pal[0]) * lanes
+  stones = _fbm(x, z, fp, seed + np.uint32(8), 0.5, 9)
+  ruts = _fbm(3.0 * x, 0.2 * z, np.maximum(3.0 * fx, 0.2 * fz), seed + np.uint32(16), 1.0, 5)
+  gravel = pal[7] * (1.0 + 2.5 * stones + 1.5 * ruts + 0.8 * grit)[:, None]
+  if tex == "plain":
+    gravel = pal[7] * (1.0 + 0.25 * stones)[:, None]
+  return lanes, gravel
+
+
+def _markings(scene, x, z, fx, fz, grit):
+  """Weight in [0, 1] and colour [n, 3] of the paint on the road."""
+  cfg, tex = scene.config, scene.config.texture
+  ax = np.abs(x)
   centre = _pulse(x + 0.075, 1000.0, 0.15 / 1000.0, fx) * _pulse(z, 9.0, 1.0 / 3.0, fz)
   edge = _pulse(ax - cfg.road_half_width + 0.2, 1000.0, 0.12 / 1000.0, fx)
   slots = _pulse(z, 6.5, 0.02, fz) * _step(ax, cfg.road_half_width + 0.2, fx)
-  col = _mix(lanes, parking, _step(ax, cfg.road_half_width, fx))
-  col = _mix(col, np.array([0.88, 0.88, 0.85]) * (1 + 0.3 * grit)[:, None],
-             np.maximum(np.maximum(centre, edge), 0.8 * slots))
-  curb = cfg.road_half_width + cfg.parking_width
-  kerb = pal[2] * (1.0 + 0.8 * grit)[:, None]
-  col = _mix(col, kerb, _step(ax, curb, fx))
+  if LAYOUTS[cfg.layout].kerb:
+    marks = np.maximum(np.maximum(centre, edge), 0.8 * slots)
+  else:  # Lane dashes between same-direction lanes; solid edges, no slots.
+    marks = np.maximum(centre, edge)
+    for lane_edge in np.arange(2 * cfg.lane_x, cfg.road_half_width - 1.0, 2 * cfg.lane_x):
+      dashes = (_pulse(ax - lane_edge + 0.06, 1000.0, 0.12 / 1000.0, fx)
+                * _pulse(z + 3.0, 12.0, 0.25, fz))
+      marks = np.maximum(marks, dashes)
+  paint = np.array([0.88, 0.88, 0.85]) * (1 + 0.3 * grit)[:, None]
+  if tex == "painted":  # Yellow lines and zebra crossings every 60 m.
+    paint = np.array([0.95, 0.78, 0.12]) * (1 + 0.3 * grit)[:, None]
+    zebra = (_pulse(x, 1.0, 0.5, fx) * _pulse(z - 20.0, 60.0, 4.0 / 60.0, fz)
+             * (1 - _step(ax, cfg.road_half_width - 0.3, fx)))
+    paint = _mix(paint, np.array([0.95, 0.95, 0.93]) * (1 + 0.3 * grit)[:, None], zebra)
+    marks = np.maximum(marks, zebra)
+  elif tex == "plain":
+    marks = 0.3 * marks
+  return marks, paint
+
+
+def _sidewalk(scene, x, z, fx, fz, fp, seed, grit):
+  """Colours [n, 3] of the sidewalk beyond the kerb."""
+  pal, tex = scene.palette, scene.config.texture
+  if tex == "stone":  # Flagstones, 0.9 x 0.6 m.
+    joints = _pulse(x, 0.6, 0.93, fx) * _pulse(z + 0.45 * (np.floor(x / 0.6) % 2), 0.9, 0.95, fz)
+    tone = _cells(x * 1.5, z, 0.9, seed + np.uint32(9), fp)
+    return pal[3] * ((0.5 + 0.5 * joints) * (0.75 + 0.5 * tone) * (1 + 0.9 * grit))[:, None]
   joints = _pulse(x, 0.5, 0.9, fx) * _pulse(z, 0.5, 0.9, fz)
-  tiles = pal[3] * ((0.55 + 0.45 * joints) * (0.75 + 0.5 * _cells(x, z, 0.5, seed, fp))
-                    * (1 + 0.9 * grit))[:, None]
+  if tex == "plain":
+    return pal[3] * ((0.9 + 0.1 * joints) * (1 + 0.2 * grit))[:, None]
+  tone = _cells(x, z, 0.5, seed, fp)
+  if tex == "painted":  # Tiles in random saturated hues.
+    hue = 0.5 + _fade(2.0, fp) * (_hash(np.floor(x / 0.5).astype(np.int64),
+                                        np.floor(z / 0.5).astype(np.int64), seed + np.uint32(10))
+                                  - 0.5)
+    tiles = _hsv_rows(hue, np.full(hue.shape, 0.7), np.full(hue.shape, 0.85))
+    return tiles * ((0.55 + 0.45 * joints) * (1 + 0.6 * grit))[:, None]
+  return pal[3] * ((0.55 + 0.45 * joints) * (0.75 + 0.5 * tone) * (1 + 0.9 * grit))[:, None]
+
+
+def _verge(scene, x, z, fx, fz, fp, seed, grit):
+  """Grass beyond an open road's shoulder: blades, clumps and dry patches."""
+  pal = scene.palette
+  # Strong detail near the band limit would not survive a bilinear warp: the
+  # grass fades out at twice the usual period.
+  fx, fz, fp = 2.0 * fx, 2.0 * fz, 2.0 * fp
+  blades = _fbm(x, z, fp, seed + np.uint32(11), 0.7, 9)
+  dry = np.clip(0.5 + 3.0 * _fbm(x, z, fp, seed + np.uint32(12), 0.04, 3), 0.0, 1.0)
+  col = _mix(pal[6], pal[6] * np.array([1.45, 1.2, 0.8]), dry)
+  if scene.config.texture == "plain":
+    return col * (1.0 + 0.25 * blades)[:, None]
+  # Verges are seen from 7 m on, at grazing angles (footprints of 0.2 to 5 m):
+  # coarse clumps carry the texture there, streaks along z nearer. (Smooth noise
+  # only: the hard edges of _cells alias at such footprints.)
+  clumps = _fbm(x, z, fp, seed + np.uint32(13), 0.1, 6)
+  streaks = _fbm(2.0 * x, 0.2 * z, np.maximum(2.0 * fx, 0.2 * fz), seed + np.uint32(15), 1.0, 6)
+  return col * (1.0 + 4.5 * clumps + 2.0 * blades + 2.0 * streaks + 0.4 * grit)[:, None]
+
+
+def _ground(scene, x, z, fx, fz):
+  """Road (asphalt or cobbles, lane markings), parking strips or shoulders, then
+  a kerb and a sidewalk ("street", "alley") or grass ("open_road")."""
+  cfg, pal = scene.config, scene.palette
+  layout = LAYOUTS[cfg.layout]
+  seed = np.full(x.shape, scene.seed, np.uint32)
+  ax, fp = np.abs(x), np.maximum(fx, fz)
+  grit = _fbm(x, z, fp, seed, 0.25, 9)
+  lanes, parking = _road(scene, x, z, fx, fz, fp, seed, grit)
+  col = _mix(lanes, parking, _step(ax, cfg.road_half_width, fx))
+  if layout.markings:
+    marks, paint = _markings(scene, x, z, fx, fz, grit)
+    col = _mix(col, paint, marks)
+  curb = cfg.road_half_width + cfg.parking_width
+  if not layout.kerb:
+    return _mix(col, _verge(scene, x, z, fx, fz, fp, seed, grit), _step(ax, curb, fx))
+  kerb = pal[2] * (1.0 + (0.2 if cfg.texture == "plain" else 0.8) * grit)[:, None]
+  col = _mix(col, kerb, _step(ax, curb, fx))
+  tiles = _sidewalk(scene, x, z, fx, fz, fp, seed, grit)
   return _mix(col, tiles, _step(ax, curb + 0.3, fx))
 
 
 def _backdrop(scene, rays, f):
-  """Sky, clouds and a distant skyline, a function of world ray direction only."""
+  """Sky, clouds and a distant skyline (city blocks or hills), a function of
+  world ray direction only."""
   pal = scene.palette
+  _, _, cloud_col, cover, skyline_col = _SKIES[scene.config.sky]
   az = np.arctan2(rays[:, 0], rays[:, 2])
   el = np.arctan2(-rays[:, 1], np.hypot(rays[:, 0], rays[:, 2]))
   fp = np.full(az.shape, 1.0 / f)  # Radians per pixel (at the image centre).
   seed = np.full(az.shape, scene.seed + 99, np.uint32)
   sky = _mix(pal[4], pal[5], np.clip(el / 0.3, 0.0, 1.0))
   clouds = _fbm(4.0 * az, 12.0 * el, 12.0 * fp, seed, 1.0, 7)
-  col = _mix(sky, np.array([0.95, 0.95, 0.97]), np.clip(4.0 * clouds + 0.2, 0.0, 1.0))
+  col = _mix(sky, np.array(cloud_col), np.clip(4.0 * clouds + cover, 0.0, 1.0))
+  if LAYOUTS[scene.config.layout].skyline == "hills":
+    ridge = _fbm(5.0 * az, np.zeros_like(az), 5.0 * fp, seed + np.uint32(2), 1.0, 6)
+    top = 0.035 + 0.07 * (ridge + 0.5)
+    hills = 0.5 + 0.8 * _fbm(50.0 * az, 50.0 * el, 50.0 * fp, seed + np.uint32(3), 1.0, 6)
+    hill_col = (np.array(skyline_col) * np.array([0.95, 1.15, 0.85])) * hills[:, None]
+    return _mix(col, hill_col, _step(top - el, 0.0, fp))
   cell = np.floor(az * 40.0).astype(np.int64)
   top = 0.01 + 0.06 * _hash(cell, np.zeros_like(cell), seed) ** 2
   city = (0.45 + 0.4 * _cells(az, el, 0.004, seed + np.uint32(1), fp))
-  city_col = np.array([0.42, 0.45, 0.52]) * city[:, None]
+  city_col = np.array(skyline_col) * city[:, None]
   return _mix(col, city_col, _step(top - el, 0.0, fp))
 
 
@@ -609,7 +1048,8 @@ def render_frame(scene: Scene, t: float, height: int, width: int) -> Dict[str, n
   """
   if not 0 <= t <= scene.config.max_frames:
     raise ValueError(f"t={t} is outside [0, {scene.config.max_frames}] (SceneConfig.max_frames)")
-  k, k_norm = intrinsics(height, width)
+  cfg = scene.config
+  k, k_norm = intrinsics(height, width, cfg.focal_norm)
   pose = camera_pose(scene, t)
   rot, center = pose[:3, :3], pose[:3, 3]
   lo = scene.box_min + t * scene.box_velocity
@@ -647,16 +1087,24 @@ def render_frame(scene: Scene, t: float, height: int, width: int) -> Dict[str, n
   fs = np.where(on_x, bfoot[2], bfoot[0])
   fq = np.where(bax == 1, bfoot[2], bfoot[1])
   material = scene.box_material[bid]
-  for mat, fn in _MATERIALS.items():
+  for mat, fn in {**_MATERIALS, BUILDING: _FACADES[cfg.texture]}.items():
     m = np.nonzero(material == mat)[0]
     if m.size:
       b = bid[m]
       rgb[box[m]] = fn(s[m], q[m], fs[m], fq[m], scene.box_seed[b], scene.box_colors[b],
                        scene.box_params[b])
+      if cfg.texture == "plain" and mat != BUILDING:
+        base = scene.box_colors[b, 1 if mat == CAR_CABIN else 0]
+        rgb[box[m]] = base + _PLAIN_CONTRAST * (rgb[box[m]] - base)
   # Constant light per outward face normal (the normal opposes the ray).
-  light = np.where(ids == BACKDROP_ID, 1.0, _FACE_LIGHT[2 * axis + (d_axis > 0)])
-  image = np.clip(np.rint(255.0 * rgb * light[:, None]), 0, 255).astype(np.uint8)
+  face_light = _FACE_LIGHT
+  if cfg.light_contrast != 1.0:
+    face_light = np.maximum(1.0 + cfg.light_contrast * (_FACE_LIGHT - 1.0), 0.05)
   backdrop = ids == BACKDROP_ID
+  light = np.where(backdrop, 1.0, face_light[2 * axis + (d_axis > 0)])
+  if cfg.exposure != 1.0 or tuple(cfg.tint) != (1.0, 1.0, 1.0):
+    rgb = rgb * (cfg.exposure * np.where(backdrop[:, None], 1.0, np.array(cfg.tint)))
+  image = np.clip(np.rint(255.0 * rgb * light[:, None]), 0, 255).astype(np.uint8)
   moving = np.zeros(n, bool)
   moving[box] = scene.box_moving[bid]
   return {
@@ -684,3 +1132,97 @@ def render_sequence(seed: int, num_frames: int, height: int, width: int,
   out = {key: np.stack([fr[key] for fr in frames]) for key in frames[0]}
   out["frame_index"] = np.arange(start, start + num_frames, dtype=np.int32)
   return out
+
+
+# ----------------------------------------------------------------------------
+# Families: named worlds that differ along the axes of variation.
+
+FAMILIES: Dict[str, SceneConfig] = {
+    # Today's world: a street of facades, parked cars and lamp posts in daylight.
+    "city": SceneConfig(),
+    # Fields and far houses under hills, trees and marker posts; fast, sparse traffic.
+    "open_road": SceneConfig(
+        layout="open_road", speed=1.6, parking_width=2.5, sidewalk_width=3.0, parked_prob=0.04,
+        moving_every=40.0, tree_every=14.0, lateral_amp=0.2),
+    # A narrow cobbled alley between tall ashlar walls, overcast; slow, pedestrians, wide FOV.
+    "alley": SceneConfig(
+        layout="alley", texture="stone", sky="overcast", exposure=0.9, light_contrast=0.8,
+        camera_height=1.5, speed=0.5, speed_jitter=0.2, lane_x=0.0, road_half_width=2.2,
+        parking_width=0.0, sidewalk_width=0.8, parked_prob=0.0, moving_every=0.0,
+        walker_every=10.0, focal_norm=0.5, lateral_amp=0.08, yaw_amp_deg=1.0),
+    # The city at dusk: dim warm light, strong shading, an orange and violet sky.
+    "dusk": SceneConfig(sky="dusk", exposure=0.6, light_contrast=1.6, tint=(1.0, 0.8, 0.58)),
+    # A four-lane road through fields: 1.8-2.2 m/frame, narrow FOV, busy traffic both ways.
+    "highway": SceneConfig(
+        layout="open_road", speed=2.0, speed_jitter=0.1, focal_norm=0.75, lane_x=1.875,
+        road_half_width=7.5, parking_width=3.0, parked_prob=0.0, moving_every=8.0,
+        oncoming_lanes=2, num_ahead=3, ahead_speed=(1.05, 1.2), overtake_every=12.0,
+        tree_every=30.0, lateral_amp=0.15, yaw_amp_deg=0.8, pitch_amp_deg=0.3),
+    # A van's camera (2.35 m, wide FOV) in a street of painted murals; more traffic.
+    "van": SceneConfig(
+        texture="painted", camera_height=2.35, focal_norm=0.45, moving_every=15.0, num_ahead=2,
+        walker_every=25.0),
+    # The city with weak, low-contrast texture in flat overcast light (a hard case).
+    "plain": SceneConfig(texture="plain", sky="overcast", light_contrast=0.5, exposure=1.05,
+                         speed=1.25),
+}
+# Families a recipe is tuned on, and those it is reported on: every held-out
+# family differs from every tuning family on at least two axes (``axes``).
+TUNING_FAMILIES = ("city", "open_road", "alley", "dusk")
+HELD_OUT_FAMILIES = ("highway", "van", "plain")
+
+
+def family(name: str) -> SceneConfig:
+  """The ``SceneConfig`` of family ``name`` (``ValueError`` naming the known ones)."""
+  if name not in FAMILIES:
+    raise ValueError(f"unknown synthetic family {name!r}; the families are "
+                     f"{', '.join(FAMILIES)}")
+  return FAMILIES[name]
+
+
+def axes(config: SceneConfig) -> Dict[str, Any]:
+  """The axes of variation of a world (two worlds differ on an axis when its
+  values differ): texture, lighting, camera height, speed, field of view,
+  layout and moving objects."""
+  c = config
+  return {
+      "texture": c.texture,
+      "lighting": (c.sky, c.exposure, c.light_contrast, tuple(c.tint)),
+      "camera_height": c.camera_height,
+      "speed": c.speed,
+      "field_of_view": c.focal_norm,
+      "layout": (c.layout, c.road_half_width, c.parking_width, c.sidewalk_width, c.lane_x,
+                 c.tree_every),
+      "moving_objects": (c.num_ahead, tuple(c.ahead_speed), c.moving_every, c.oncoming_lanes,
+                         c.overtake_every, c.walker_every, c.parked_prob),
+  }
+
+
+def frame_statistics(frame: Dict[str, np.ndarray]) -> Dict[str, float]:
+  """Summary statistics of a ``render_frame`` result (docs/worlds.md).
+
+  Returns:
+    ``image_std``: std of the uint8 image (all channels); ``texture``: mean
+    absolute luminance difference (grey levels) between horizontally or
+    vertically adjacent pixels of the same surface, backdrop excluded (how much
+    texture photometric losses see); ``ground_below_horizon``: the fraction of
+    the pixels below the image centre row that see the ground plane;
+    ``backdrop``: fraction of backdrop pixels; ``moving``: fraction of pixels
+    on moving objects; ``depth_median``: median z-depth (m) off the backdrop.
+  """
+  ids, image = frame["object_id"], frame["image"].astype(np.float64)
+  lum = image @ np.array([0.299, 0.587, 0.114])
+  same_x = (ids[:, 1:] == ids[:, :-1]) & (ids[:, 1:] != BACKDROP_ID)
+  same_y = (ids[1:] == ids[:-1]) & (ids[1:] != BACKDROP_ID)
+  diffs = np.concatenate([np.abs(np.diff(lum, axis=1))[same_x],
+                          np.abs(np.diff(lum, axis=0))[same_y]])
+  height = ids.shape[0]
+  backdrop = frame["backdrop"]
+  return {
+      "image_std": float(frame["image"].std()),
+      "texture": float(diffs.mean()) if diffs.size else 0.0,
+      "ground_below_horizon": float(np.mean(ids[(height + 1) // 2:] == GROUND_ID)),
+      "backdrop": float(backdrop.mean()),
+      "moving": float(np.mean(frame["dynamic"] & ~backdrop)),
+      "depth_median": float(np.median(frame["depth"][~backdrop])) if (~backdrop).any() else 0.0,
+  }

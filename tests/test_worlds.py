@@ -1,0 +1,153 @@
+"""Tests of the synthetic world's families of variation."""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from mono_vifi_jax.data import synthetic
+
+H, W = 48, 160
+FAMILIES = tuple(synthetic.FAMILIES)
+
+# sha256 of image bytes + depth bytes of the default world at 48x160, written
+# down from the code before families existed (NumPy 2.4, x86-64): the default
+# world must keep rendering exactly these frames.
+DEFAULT_HASHES = {
+    (0, 0.0): "18740a34d24c3d0fb7340960817b6609066b05ac8b6738d71b556e62c0452107",
+    (0, 3.5): "3cd0ef4a5659d347c6588b5528bdba8c37983109fface35d69ab36842b7e2f18",
+    (0, 10.0): "7669a963ffe043829fb575928de1c9dfa9ee4866c94703e3a72a1d6ae0795645",
+    (7, 0.0): "d8485ec86933e49b74c23dca13b8566eb2c7573ee915e597c61dc927e6a2f688",
+    (7, 3.5): "36c9c82ae02b6b793d9fc6f0a01111446bdf05bcae7ee2385873f9e6126a2f3c",
+    (7, 10.0): "445b73f35775f39b1b9c45a1ddcb2d4d106c8e7da73099cebbd4541786264b1e",
+}
+
+
+def _hash(frame):
+  return hashlib.sha256(frame["image"].tobytes() + frame["depth"].tobytes()).hexdigest()
+
+
+@pytest.mark.parametrize("config", [None, synthetic.FAMILIES["city"]], ids=["default", "city"])
+def test_the_default_world_renders_bit_for_bit_as_before_families(config):
+  got = {}
+  for seed in (0, 7):
+    scene = synthetic.make_scene(seed, config)
+    for t in (0.0, 3.5, 10.0):
+      got[(seed, t)] = _hash(synthetic.render_frame(scene, t, H, W))
+  assert got == DEFAULT_HASHES
+
+
+def test_the_registry_splits_families_into_tuning_and_held_out():
+  assert synthetic.FAMILIES["city"] == synthetic.SceneConfig()
+  assert len(FAMILIES) >= 7
+  tuning, held_out = synthetic.TUNING_FAMILIES, synthetic.HELD_OUT_FAMILIES
+  assert "city" in tuning and not set(tuning) & set(held_out)
+  assert sorted(tuning + held_out) == sorted(FAMILIES)
+  axes = {name: synthetic.axes(cfg) for name, cfg in synthetic.FAMILIES.items()}
+  assert len({json.dumps(a, sort_keys=True) for a in axes.values()}) == len(FAMILIES)
+  for axis in axes["city"]:  # Every axis varies, among the tuning families too.
+    assert len({repr(a[axis]) for a in axes.values()}) >= 2, axis
+  for axis in ("texture", "lighting", "camera_height", "speed", "field_of_view", "layout",
+               "moving_objects"):
+    assert len({repr(axes[n][axis]) for n in tuning}) >= 2, axis
+  for h in held_out:
+    for t in tuning:
+      differ = [k for k in axes[h] if axes[h][k] != axes[t][k]]
+      assert len(differ) >= 2, (h, t, differ)
+    # Each held-out family has a value on some axis that no tuning family has.
+    assert any(all(axes[h][k] != axes[t][k] for t in tuning) for k in axes[h]), h
+
+
+def test_unknown_names_are_clear_errors():
+  with pytest.raises(ValueError, match=r"unknown synthetic family 'nope'; the families are city, "):
+    synthetic.family("nope")
+  with pytest.raises(ValueError, match=r"layout='x' is unknown; known: street, open_road, alley"):
+    synthetic.SceneConfig(layout="x")
+  with pytest.raises(ValueError, match=r"texture='wood' is unknown"):
+    synthetic.SceneConfig(texture="wood")
+  with pytest.raises(ValueError, match="would be driven into"):
+    synthetic.SceneConfig(ahead_speed=(0.9, 1.2))
+  with pytest.raises(ValueError, match="set moving_every=0"):
+    synthetic.SceneConfig(lane_x=0.0)
+  with pytest.raises(ValueError, match="parking_width >= 1.9"):
+    synthetic.SceneConfig(parking_width=0.5)
+
+
+@pytest.fixture(scope="module")
+def renders():
+  """Two frames (t = 4 and 5) of world 1 of every family, and the same frames again."""
+  out = {}
+  for name in FAMILIES:
+    scene = synthetic.make_scene(1, synthetic.FAMILIES[name])
+    out[name] = (scene, [synthetic.render_frame(scene, t, H, W) for t in (4, 5)])
+  return out
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_every_family_is_deterministic_and_plausible(name, renders):
+  cfg = synthetic.FAMILIES[name]
+  scene, (f0, f1) = renders[name]
+  again = synthetic.render_frame(synthetic.make_scene(1, cfg), 4, H, W)
+  for key in f0:
+    np.testing.assert_array_equal(f0[key], again[key], err_msg=key)
+  depth = f0["depth"]
+  assert np.all(np.isfinite(depth)) and depth.min() > 0 and depth.max() <= synthetic.BACKDROP_DEPTH
+  assert np.all(depth[f0["backdrop"]] == synthetic.BACKDROP_DEPTH)
+  assert np.all(f0["dynamic"][f0["backdrop"]])
+  stats = synthetic.frame_statistics(f0)
+  assert stats["ground_below_horizon"] > 0.15, stats
+  # Texture everywhere for photometric losses; weak but present in "plain".
+  city = synthetic.frame_statistics(renders["city"][1][0])["texture"]
+  if name == "plain":
+    assert 1.0 < stats["texture"] < 0.6 * city, stats
+  else:
+    assert stats["image_std"] > 15 and stats["texture"] > 2.0, stats
+  # The ground plane stays y = 0, the camera at its height, moving at its speed.
+  inv_k = np.linalg.inv(f0["K"].astype(np.float64))
+  v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+  cam = (np.stack([u, v, np.ones_like(u)], -1) @ inv_k.T) * depth[..., None].astype(np.float64)
+  pose = f0["pose"].astype(np.float64)
+  world = cam @ pose[:3, :3].T + pose[:3, 3]
+  ground = f0["object_id"] == synthetic.GROUND_ID
+  np.testing.assert_allclose(world[ground][:, 1], 0.0, atol=2e-4)
+  assert abs(pose[1, 3] + cfg.camera_height) < 0.05
+  step = f1["pose"][2, 3] - f0["pose"][2, 3]
+  assert cfg.speed * (1 - cfg.speed_jitter) - 0.35 < step < cfg.speed * (1 + cfg.speed_jitter) + 0.35
+
+
+@pytest.mark.parametrize("name", [n for n in FAMILIES if n != "city"])
+def test_families_differ_from_the_city(name, renders):
+  city = renders["city"][1][0]["image"].astype(np.float64)
+  other = renders[name][1][0]["image"].astype(np.float64)
+  assert np.abs(city - other).mean() > 15
+
+
+def test_the_field_of_view_sets_the_intrinsics(renders):
+  for name in ("highway", "van", "alley", "city"):
+    focal = synthetic.FAMILIES[name].focal_norm
+    frame = renders[name][1][0]
+    np.testing.assert_allclose(frame["K"], [[focal * W, 0, W / 2], [0, focal * W, H / 2],
+                                            [0, 0, 1]], rtol=1e-6)
+    np.testing.assert_allclose(frame["K_norm"][:2, :3],
+                               [[focal, 0, 0.5], [0, focal * W / H, 0.5]], rtol=1e-6)
+  assert synthetic.FAMILIES["highway"].focal_norm > synthetic.FOCAL_NORM  # narrower
+  assert synthetic.FAMILIES["van"].focal_norm < synthetic.FOCAL_NORM  # wider
+  np.testing.assert_array_equal(synthetic.intrinsics(H, W, 0.75)[0], renders["highway"][1][0]["K"])
+
+
+def test_moving_objects_of_the_families(renders):
+  def moving(name):
+    scene = renders[name][0]
+    return scene.box_velocity[scene.box_moving]
+  highway = moving("highway")
+  assert np.any(highway[:, 2] < 0) and np.any(highway[:, 2] > 0)
+  speed = renders["highway"][0].speed
+  slow = highway[(highway[:, 2] > 0) & (highway[:, 2] < speed)]
+  assert len(slow), "no slower cars to overtake"
+  alley = moving("alley")
+  assert not np.any(alley[:, 2] < -0.2), "oncoming cars in the alley"
+  assert np.any(np.abs(alley[:, 2]) < 0.2), "no pedestrians in the alley"
+  scene = renders["open_road"][0]
+  assert np.any(scene.box_material == synthetic.FOLIAGE)
+  assert not np.any(renders["city"][0].box_material >= synthetic.BARK)
