@@ -25,6 +25,9 @@ FIELD_HELP = {
     "data.store_dir": "a frame store built by experiments/build_dataset.py",
     "data.data_dir": "where the built-in synthetic world is built (empty: <workdir>/data)",
     "data.synthetic_config": "the synthetic world's size: tiny or small",
+    "data.synthetic_family": "the synthetic world's family (mono_vifi_jax/data/synthetic.py "
+                             "FAMILIES; docs/worlds.md): city, open_road, alley, dusk, highway, "
+                             "van or plain",
     "data.train_split": "the store's split to train on",
     "data.test_split": "the store's split to evaluate on",
     "data.height": "network input height in pixels (a multiple of 32)",
@@ -118,6 +121,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.store_dir = ""
   c.data.data_dir = ""
   c.data.synthetic_config = "small"
+  c.data.synthetic_family = "city"
   c.data.train_split = "train"
   c.data.test_split = "test"
   c.data.height = 192

@@ -46,6 +46,7 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c.data.name = "kitti"  # "kitti" | "cityscapes" | "folder" | "synthetic"
   c.data.data_dir = ""  # frame store directory; synthetic: where to build it
   c.data.synthetic_config = "small"  # synthetic_tfds config (dataset="synthetic" only)
+  c.data.synthetic_family = "city"  # its world: a synthetic.FAMILIES name (docs/worlds.md)
   c.data.train_split = "train"
   c.data.eval_split = "val"  # "" = no final evaluation
   c.data.eval_batch_size = 8

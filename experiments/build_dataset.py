@@ -10,6 +10,8 @@
   python experiments/build_dataset.py folder --raw_dir /my/videos --data_dir /my/stores --stride 1 \
       --split train=seq_a,seq_b --split test=seq_c --static_threshold 0.01
   python experiments/build_dataset.py synthetic --data_dir runs/data --synthetic_config small
+  python experiments/build_dataset.py synthetic --data_dir runs/data --synthetic_config small \
+      --synthetic_family alley
   python experiments/build_dataset.py kitti_gt --raw_dir /data/kitti_raw \
       --split test=splits/eigen/test_files.txt --output /data/gt_depths.npz
 
@@ -60,6 +62,9 @@ def define_flags(fv: flags.FlagValues) -> None:
                      "the last kept one is below this", flag_values=fv)
   flags.DEFINE_string("synthetic_config", "small", "synthetic: tiny, small or kitti",
                       flag_values=fv)
+  flags.DEFINE_string("synthetic_family", "city", "synthetic: the world, a synthetic.FAMILIES "
+                      "name (city, open_road, alley, dusk, highway, van, plain; docs/worlds.md)",
+                      flag_values=fv)
   flags.DEFINE_string("output", None, "kitti_gt: the .npz to write", flag_values=fv)
 
 
@@ -71,7 +76,8 @@ def main(argv=None) -> int:
   try:
     if args.kind == "synthetic":
       from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
-      store = synthetic_tfds.prepare(args.data_dir or "runs/data", args.synthetic_config).data_dir
+      store = synthetic_tfds.prepare(args.data_dir or "runs/data", args.synthetic_config,
+                                     family=args.synthetic_family).data_dir
     elif args.kind == "kitti_gt":
       from mono_vifi_jax.data import kitti  # pylint: disable=import-outside-toplevel
       (name, split_file), = _pairs(args.split, "split").items()

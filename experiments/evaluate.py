@@ -4,7 +4,8 @@ Datasets (``--dataset``, several allowed, comma-separated) and where their frame
 
 * ``synthetic``: the procedural test world, no download. Without a data dir the
   test sequences are rendered on the fly with ``synthetic.render_sequence`` at
-  the network size (seeds ``1_000_000 + i``, the TFDS builder's test seeds);
+  the network size (seeds ``1_000_000 + i``, the TFDS builder's test seeds; world
+  ``--synthetic_family``, default ``city``);
   ``--data_dir synthetic=DIR`` reads a ``synthetic_tfds`` build instead. Every
   frame of every sequence is evaluated; the first and last frame of a sequence
   miss a neighbour, and, as KITTI's loader does, **both** neighbours are then the
@@ -95,7 +96,7 @@ def define_flags(fv: flags.FlagValues) -> None:
                     flag_values=fv)
   flags.DEFINE_float("camera_height", None, "METRES: also score each image with its metric "
                      "scale from a ground-plane fit and this camera height (KITTI, synthetic: "
-                     "1.65), no median scaling.", flag_values=fv)
+                     "1.65; the family's SceneConfig.camera_height), no median scaling.", flag_values=fv)
   flags.DEFINE_integer("num_vis", 0, "Write pictures of the first N images.", flag_values=fv)
   flags.DEFINE_integer("max_images", None, "Evaluate only the first N images per dataset.",
                        flag_values=fv)
@@ -107,6 +108,9 @@ def define_flags(fv: flags.FlagValues) -> None:
                        flag_values=fv)
   flags.DEFINE_integer("synthetic_seed_offset", 0, "Seed offset of the rendered sequences.",
                        flag_values=fv)
+  flags.DEFINE_string("synthetic_family", "city", "World of the rendered sequences: a "
+                      "synthetic.FAMILIES name (docs/worlds.md; a build holds its own).",
+                      flag_values=fv)
   flags.mark_flag_as_required("weights", flag_values=fv)
   flags.register_validator(
       "dataset", lambda v: bool(v) and set(v) <= set(DATASETS) and len(set(v)) == len(v),
@@ -183,6 +187,8 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
   # size is the predictor's.
   synthetic = {"num_sequences": args.synthetic_sequences, "num_frames": args.synthetic_frames,
                "seed_offset": args.synthetic_seed_offset}
+  if args.synthetic_family != "city":
+    synthetic["family"] = args.synthetic_family
   evals = evaluators.build_evaluators(
       [(d, data_dirs.get(d)) for d in datasets], None, None, splits=splits, gt_files=gt_files,
       per_benchmark={"synthetic": synthetic} if "synthetic" in datasets else None,

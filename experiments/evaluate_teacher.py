@@ -35,6 +35,8 @@ def define_flags(fv: flags.FlagValues) -> None:
   flags.DEFINE_list("gaps", ["1", "2"], "comma-separated gaps, in frames between the two "
                     "neighbours (e.g. 1,2)", flag_values=fv)
   flags.DEFINE_integer("worlds", 4, "synthetic test worlds", flag_values=fv)
+  flags.DEFINE_string("synthetic_family", "city", "their world: a synthetic.FAMILIES name "
+                      "(docs/worlds.md)", flag_values=fv)
   flags.DEFINE_integer("frames", 24, "start frames per world", flag_values=fv)
   flags.DEFINE_integer("batch_size", 8, "batch size", flag_values=fv)
   flags.DEFINE_string("output", None, "write the table here as JSON", flag_values=fv)
@@ -54,7 +56,8 @@ def main(argv=None) -> dict:
   # pylint: disable=import-outside-toplevel
   import jax
   from mono_vifi_jax import pretrained_io, training, vfi_training
-  from mono_vifi_jax.data import synthetic_tfds, triplets
+  from mono_vifi_jax.data import synthetic, synthetic_tfds, triplets
+  synthetic.family(args.synthetic_family)  # an unknown family fails before any work
   if bool(args.vfi_weights) == bool(args.random_init):
     raise ValueError("pass exactly one of --vfi_weights DIR and --random_init")
   meta = {}
@@ -72,18 +75,20 @@ def main(argv=None) -> dict:
   batch = max(args.batch_size // mesh.devices.size, 1) * mesh.devices.size
   seeds = [synthetic_tfds.TEST_SEED_OFFSET + i for i in range(args.worlds)]
   rows = []
-  print(f"IFRNet-{size} at {width}x{height}, {args.worlds} synthetic test worlds x {args.frames} "
-        f"triplets per gap")
+  print(f"IFRNet-{size} at {width}x{height}, {args.worlds} synthetic {args.synthetic_family} test "
+        f"worlds x {args.frames} triplets per gap")
   print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8}")
   for gap in gaps:
     start = time.time()
-    reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width)
+    reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width,
+                                         family=args.synthetic_family)
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
            "seconds": round(time.time() - start, 1)}
     rows.append(row)
     print(f"{gap:>5g} {ev['psnr']:>10.2f} {ev['psnr_average_baseline']:>11.2f} {row['gain']:>+8.2f}")
-  result = {"vfi_size": size, "height": height, "width": width, "worlds": seeds,
+  result = {"vfi_size": size, "height": height, "width": width, "family": args.synthetic_family,
+            "worlds": seeds,
             "frames": args.frames, "rows": rows, "devices": jax.device_count()}
   if args.output:
     with open(args.output, "w") as f:

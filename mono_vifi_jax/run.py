@@ -67,6 +67,7 @@ def teacher_config(config: ml_collections.ConfigDict, workdir: str,
     if config.data.name == "synthetic":
       vfi_config.data.name = "synthetic"
       vfi_config.data.synthetic_config = config.data.synthetic_config
+      vfi_config.data.synthetic_family = config.data.synthetic_family
       vfi_config.data.data_dir = config.data.data_dir or os.path.join(workdir, "data")
     else:
       if not config.data.store_dir:

@@ -31,13 +31,13 @@ from mono_vifi_jax.models import pose as pose_lib
 # ---------------------------------------------------------------------------
 
 def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
-  """The ``FrameSplit`` of ``split`` for ``config.data`` (building the synthetic world if
-  absent)."""
+  """The ``FrameSplit`` of ``split`` for ``config.data`` (building the synthetic world of
+  ``synthetic_config``'s size and ``synthetic_family``'s world if absent)."""
   ds = config.data
   if ds.name == "synthetic":
     from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
     root = ds.data_dir or os.path.join(workdir, "data")
-    builder = synthetic_tfds.prepare(root, ds.synthetic_config)
+    builder = synthetic_tfds.prepare(root, ds.synthetic_config, family=ds.synthetic_family)
     return frame_store.open_split(builder.data_dir, split)
   if not ds.store_dir:
     raise ValueError(

@@ -281,8 +281,9 @@ def open_splits(config, workdir: str
                 ) -> Tuple[frame_store.FrameSplit, Optional[frame_store.FrameSplit]]:
   """(train split, eval split or None) of the configured frame store.
 
-  ``dataset="synthetic"`` builds (once) the synthetic world store
-  ``synthetic_config`` under ``data_dir`` (default ``<workdir>/data``);
+  ``dataset="synthetic"`` builds (once) the synthetic world store of size
+  ``synthetic_config`` and world ``synthetic_family`` under ``data_dir``
+  (default ``<workdir>/data``);
   ``"kitti"``/``"cityscapes"``/``"folder"`` open the frame store at
   ``data_dir`` (the directory ``experiments/build_dataset.py`` printed).
   """
@@ -291,7 +292,8 @@ def open_splits(config, workdir: str
   if config.data.name == "synthetic":
     from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
     root = config.data.data_dir or os.path.join(workdir, "data")
-    store = synthetic_tfds.prepare(root, config.data.synthetic_config).data_dir
+    store = synthetic_tfds.prepare(root, config.data.synthetic_config,
+                                   family=config.data.synthetic_family).data_dir
   else:
     if not config.data.data_dir:
       raise ValueError(
@@ -369,11 +371,10 @@ def training_reader(config, train_split: frame_store.FrameSplit):
     raise ValueError(f"config.data.exact_midframes needs the built-in synthetic world, not "
                      f"data.name={config.data.name!r}: a video holds no frame between two frames")
   from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
-  worlds = {c.name: c for c in synthetic_tfds.MonoVifiSynthetic.BUILDER_CONFIGS}
-  world = worlds[config.data.synthetic_config]
+  world = synthetic_tfds.world_config(config.data.synthetic_config, config.data.synthetic_family)
   return triplets.SyntheticMidframes(
       world.seeds("train"), world.frames_per_sequence - 1, 1.0, config.data.height,
-      config.data.width, render_size=(world.height, world.width))
+      config.data.width, render_size=(world.height, world.width), family=world.family)
 
 
 def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,

@@ -1,11 +1,13 @@
-"""Tests of the synthetic world's families of variation."""
+"""Tests of the synthetic world's families of variation and of their plumbing."""
 
 import hashlib
 import json
 
+import cv2
 import numpy as np
 import pytest
 
+import experiment_scripts
 from mono_vifi_jax.data import synthetic
 
 H, W = 48, 160
@@ -151,3 +153,104 @@ def test_moving_objects_of_the_families(renders):
   scene = renders["open_road"][0]
   assert np.any(scene.box_material == synthetic.FOLIAGE)
   assert not np.any(renders["city"][0].box_material >= synthetic.BARK)
+
+
+def test_a_family_store_has_its_world_and_its_own_directory(tmp_path):
+  from mono_vifi_jax.data import synthetic_tfds
+  assert synthetic_tfds.world_config("tiny") is synthetic_tfds.SIZES["tiny"]
+  cfg = synthetic_tfds.world_config("tiny", "highway")
+  assert (cfg.name, cfg.family) == ("tiny_highway", "highway") and "highway" in cfg.description
+  assert [c.name for c in synthetic_tfds.MonoVifiSynthetic.BUILDER_CONFIGS][:3] == [
+      "tiny", "small", "kitti"]
+  with pytest.raises(ValueError, match="unknown synthetic family 'nope'; the families are city"):
+    synthetic_tfds.prepare(str(tmp_path), "tiny", family="nope")
+  with pytest.raises(ValueError, match="unknown synthetic size 'huge'"):
+    synthetic_tfds.world_config("huge", "city")
+  with pytest.raises(ValueError, match="already names its world"):
+    synthetic_tfds.prepare(str(tmp_path), "tiny_van", family="alley")
+  assert not (tmp_path / synthetic_tfds.TFDS_SUBDIR).exists()
+  builder = synthetic_tfds.prepare(str(tmp_path), "tiny", family="highway")
+  assert builder.builder_config is cfg
+  assert builder.data_dir != synthetic_tfds.MonoVifiSynthetic(
+      data_dir=str(tmp_path / synthetic_tfds.TFDS_SUBDIR), config="tiny").data_dir
+  assert "tiny_highway" in str(builder.data_dir)
+  test = builder.as_data_source("test")
+  example = test[1]
+  np.testing.assert_allclose(example["K"][0, 0], 0.75 * cfg.width, rtol=1e-6)
+  direct = synthetic.render_frame(
+      synthetic.make_scene(example["sequence_id"], synthetic.FAMILIES["highway"]),
+      example["frame_index"], cfg.height, cfg.width)
+  for key in ("image", "depth", "K", "K_norm", "pose", "dynamic"):
+    np.testing.assert_array_equal(example[key], direct[key], err_msg=key)
+  # The same store by its config name.
+  assert synthetic_tfds.prepare(str(tmp_path), "tiny_highway").data_dir == builder.data_dir
+
+
+def test_build_dataset_builds_a_familys_store(tmp_path, capsys):
+  script = experiment_scripts.load("build_dataset")
+  args = ["synthetic", "--data_dir", str(tmp_path), "--synthetic_config", "tiny"]
+  with pytest.raises(ValueError, match="unknown synthetic family 'nope'"):
+    script.main(args + ["--synthetic_family", "nope"])
+  assert script.main(args + ["--synthetic_family", "van"]) == 0
+  store = capsys.readouterr().out.strip().splitlines()[-1]
+  assert "mono_vifi_synthetic/tiny_van" in store
+
+
+def test_the_config_field_reaches_the_datasets_and_the_teacher(tmp_path):
+  from configs import common
+  from configs import vfi as vfi_configs
+  from mono_vifi_jax import checkpoint, run, trainer, vfi_training
+  c = common.base_config()
+  assert c.data.synthetic_family == "city" and vfi_configs.get_config().data.synthetic_family == \
+      "city"
+  c.data.name, c.data.synthetic_config, c.data.synthetic_family = "synthetic", "tiny", "alley"
+  c.data.data_dir = str(tmp_path / "data")
+  split = trainer.open_dataset(c, str(tmp_path), "train")
+  k_norm = np.asarray(split.source[0]["K_norm"])
+  assert k_norm[0, 0] == pytest.approx(synthetic.FAMILIES["alley"].focal_norm)
+  v = vfi_configs.get_config("synthetic")
+  v.data.synthetic_config, v.data.synthetic_family = "tiny", "alley"
+  v.data.data_dir = str(tmp_path / "data")
+  train, _ = vfi_training.open_splits(v, str(tmp_path / "vfi"))
+  np.testing.assert_array_equal(train.source[3]["image"], split.source[3]["image"])
+  v.data.exact_midframes = True
+  reader = vfi_training.training_reader(v, train)
+  assert "alley" in reader.split.name
+  scene = synthetic.make_scene(0, synthetic.FAMILIES["alley"])
+  mid = synthetic.render_frame(scene, 0.5, H, W)["image"]  # the tiny store's size
+  np.testing.assert_array_equal(reader.triplet(0)[1], cv2.resize(
+      mid, (v.data.width, v.data.height), interpolation=cv2.INTER_LINEAR))
+  # The depth run's teacher pre-trains on the same world.
+  c.teacher.pretrain = True
+  _, teacher = run.teacher_config(c, str(tmp_path), vfi_configs.get_config("synthetic"))
+  assert teacher.data.synthetic_family == "alley"
+  # A resume may not change the world.
+  checkpoint.save_config(str(tmp_path / "run"), c.to_dict())
+  c.data.synthetic_family = "city"
+  with pytest.raises(ValueError, match="data.synthetic_family: 'alley' -> 'city'"):
+    checkpoint.config_changes(str(tmp_path / "run"), c.to_dict())
+
+
+def test_exact_midframes_render_the_family():
+  from mono_vifi_jax.data import triplets
+  reader = triplets.SyntheticMidframes([3], 2, 1, H, W, family="van")
+  scene = synthetic.make_scene(3, synthetic.FAMILIES["van"])
+  np.testing.assert_array_equal(reader.triplet(1)[1],
+                                synthetic.render_frame(scene, 1.5, H, W)["image"])
+  with pytest.raises(ValueError, match="unknown synthetic family"):
+    triplets.SyntheticMidframes([3], 2, 1, H, W, family="nope")
+
+
+def test_the_synthetic_evaluator_uses_the_familys_world_and_intrinsics():
+  from mono_vifi_jax.evaluation import evaluators, sources
+  ev = evaluators.SyntheticEvaluator(num_sequences=1, num_frames=2, height=H, width=W,
+                                     family="highway")
+  np.testing.assert_allclose(ev.intrinsics(H, W)[0, 0], 0.75 * W, rtol=1e-6)
+  assert "highway test sequences" in ev.describe(H, W)
+  sample = next(iter(sources.synthetic_rendered(1, 2, H, W, family="highway")))
+  from mono_vifi_jax.data.synthetic_tfds import TEST_SEED_OFFSET
+  direct = synthetic.render_sequence(TEST_SEED_OFFSET, 2, H, W, synthetic.FAMILIES["highway"])
+  np.testing.assert_array_equal(sample["depth"], direct["depth"][0])
+  np.testing.assert_allclose(sample["K"], direct["K"][0])
+  with pytest.raises(ValueError, match="unknown synthetic family"):
+    evaluators.SyntheticEvaluator(num_sequences=1, num_frames=2, family="nope")

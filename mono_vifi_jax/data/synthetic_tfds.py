@@ -8,7 +8,10 @@ the records of a split are ordered by (sequence, frame): record ``i`` and
 ``i + 1`` are consecutive frames unless ``frame_index`` wraps to 0.
 
 Every record equals ``synthetic.render_frame(synthetic.make_scene(
-sequence_id), frame_index, height, width)``.
+sequence_id, synthetic.FAMILIES[family]), frame_index, height, width)``, where
+``family`` is the builder config's (``"city"``, today's world, for the configs
+``tiny``, ``small`` and ``kitti``; ``world_config(size, family)`` names the
+others ``f"{size}_{family}"``, e.g. ``tiny_alley``, each its own store).
 
 Works without TensorFlow: records are written as array_record (the builder's
 default ``file_format``), images are PNG-encoded here with PIL (TFDS only needs
@@ -18,6 +21,7 @@ TF to encode NumPy images itself), and reading goes through
 Usage::
 
   builder = prepare(workdir, "tiny")          # writes <workdir>/tfds/...
+  builder = prepare(workdir, "tiny", family="alley")  # .../mono_vifi_synthetic/tiny_alley/...
   ds = builder.as_data_source("train")        # random access, len(ds)
   ds = tfds.data_source("mono_vifi_synthetic/tiny", split="train",
                         data_dir=os.path.join(workdir, "tfds"))
@@ -26,7 +30,8 @@ Usage::
 Features of a record:
   image: uint8 [H, W, 3] RGB (stored as PNG).
   depth: float32 [H, W] z-depth in metres, in (0, synthetic.BACKDROP_DEPTH].
-  K: float32 [3, 3] pixel intrinsics (fx = fy = 0.58 W, cx = W/2, cy = H/2).
+  K: float32 [3, 3] pixel intrinsics (fx = fy = focal_norm W, cx = W/2, cy = H/2;
+    focal_norm = 0.58 but in the families with another field of view).
   K_norm: float32 [4, 4] KITTI-style normalised intrinsics.
   pose: float32 [4, 4] camera-to-world (x right, y down, z forward).
   dynamic: bool [H, W] pixels not fixed in the world (moving cars, backdrop).
@@ -37,6 +42,7 @@ Features of a record:
 """
 
 import dataclasses
+import functools
 import io
 import os
 from typing import Union
@@ -56,13 +62,15 @@ TFDS_SUBDIR = "tfds"
 
 @dataclasses.dataclass(eq=False)
 class SyntheticConfig(tfds.core.BuilderConfig):
-  """Size of a generated dataset (images are ``height`` x ``width`` pixels)."""
+  """Size of a generated dataset (images are ``height`` x ``width`` pixels) and
+  its world (``family``, a ``synthetic.FAMILIES`` name)."""
   height: int = 192
   width: int = 640
   num_train_sequences: int = 40
   num_test_sequences: int = 8
   frames_per_sequence: int = 100
   seed_offset: int = 0
+  family: str = "city"
 
   def seeds(self, split: str):
     base = self.seed_offset + (TEST_SEED_OFFSET if split == "test" else 0)
@@ -76,22 +84,47 @@ def _png(image: np.ndarray) -> bytes:
   return buf.getvalue()
 
 
+# The sizes: the builder configs of the "city" world keep these names.
+SIZES = {
+    "tiny": SyntheticConfig(name="tiny", description="48x160, 2+1 sequences of 4 frames (tests).",
+                            height=48, width=160, num_train_sequences=2, num_test_sequences=1,
+                            frames_per_sequence=4),
+    "small": SyntheticConfig(name="small", description="96x320, 20+4 sequences of 50 frames.",
+                             height=96, width=320, num_train_sequences=20, num_test_sequences=4,
+                             frames_per_sequence=50),
+    "kitti": SyntheticConfig(name="kitti", description="192x640, 40+8 sequences of 100 frames.",
+                             height=192, width=640, num_train_sequences=40, num_test_sequences=8,
+                             frames_per_sequence=100),
+}
+
+
+@functools.lru_cache(maxsize=None)  # One object per config: TFDS checks identity.
+def world_config(size: str, family: str = "city") -> SyntheticConfig:
+  """The builder config of size ``size`` (a ``SIZES`` name) in world ``family``.
+
+  ``"city"`` gives the size's own config (name ``size``, so that stores built
+  before families existed stay valid); another family gives ``f"{size}_{family}"``.
+
+  Raises:
+    ValueError: an unknown size or family, naming the known ones.
+  """
+  if size not in SIZES:
+    raise ValueError(f"unknown synthetic size {size!r}; the sizes are {', '.join(SIZES)}")
+  synthetic.family(family)  # Raises for an unknown family.
+  base = SIZES[size]
+  if family == "city":
+    return base
+  return dataclasses.replace(base, name=f"{size}_{family}", family=family,
+                             description=f"{base.description[:-1]}, world family {family!r}.")
+
+
 class MonoVifiSynthetic(tfds.core.GeneratorBasedBuilder):
   """Procedural KITTI-like driving sequences; one record per frame."""
 
   VERSION = tfds.core.Version("1.0.0")
   RELEASE_NOTES = {"1.0.0": "First version."}
-  BUILDER_CONFIGS = [
-      SyntheticConfig(name="tiny", description="48x160, 2+1 sequences of 4 frames (tests).",
-                      height=48, width=160, num_train_sequences=2, num_test_sequences=1,
-                      frames_per_sequence=4),
-      SyntheticConfig(name="small", description="96x320, 20+4 sequences of 50 frames.",
-                      height=96, width=320, num_train_sequences=20, num_test_sequences=4,
-                      frames_per_sequence=50),
-      SyntheticConfig(name="kitti", description="192x640, 40+8 sequences of 100 frames.",
-                      height=192, width=640, num_train_sequences=40, num_test_sequences=8,
-                      frames_per_sequence=100),
-  ]
+  BUILDER_CONFIGS = [world_config(size, family) for family in synthetic.FAMILIES
+                     for size in SIZES]
   DEFAULT_CONFIG_NAME = "tiny"
   # TFDS 4.9.10 derives this through `importlib_resources`, a backport it only
   # installs on Python < 3.9; naming the file directly avoids that import.
@@ -134,7 +167,7 @@ class MonoVifiSynthetic(tfds.core.GeneratorBasedBuilder):
   def _generate_examples(self, seeds):
     cfg = self.builder_config
     for seed in seeds:
-      scene = synthetic.make_scene(seed)
+      scene = synthetic.make_scene(seed, synthetic.family(cfg.family))
       for t in range(cfg.frames_per_sequence):
         frame = synthetic.render_frame(scene, t, cfg.height, cfg.width)
         yield f"{seed:08d}_{t:06d}", {
@@ -151,14 +184,36 @@ class MonoVifiSynthetic(tfds.core.GeneratorBasedBuilder):
         }
 
 
-def prepare(workdir: str, config: Union[str, SyntheticConfig] = "tiny") -> MonoVifiSynthetic:
+def prepare(workdir: str, config: Union[str, SyntheticConfig] = "tiny",
+            family: str = "city") -> MonoVifiSynthetic:
   """Generates (once) the dataset under ``<workdir>/tfds`` and returns its builder.
 
   Args:
     workdir: the caller's working directory; nothing is written elsewhere.
-    config: a BUILDER_CONFIGS name (``"tiny"``, ``"small"``, ``"kitti"``) or a
-      custom ``SyntheticConfig`` (give it a unique ``name``).
+    config: a size (``"tiny"``, ``"small"``, ``"kitti"``; see ``SIZES``), any
+      BUILDER_CONFIGS name (e.g. ``"tiny_alley"``), or a custom
+      ``SyntheticConfig`` (give it a unique ``name``; ``family`` is then its own).
+    family: the world (a ``synthetic.FAMILIES`` name) when ``config`` is a size.
+
+  Raises:
+    ValueError: an unknown size, config name or family (naming the known ones).
   """
+  if isinstance(config, str):
+    named = {c.name: c for c in MonoVifiSynthetic.BUILDER_CONFIGS}
+    if config in SIZES:
+      config = world_config(config, family)
+    elif config not in named:
+      raise ValueError(f"unknown synthetic config {config!r}; the sizes are "
+                       f"{', '.join(SIZES)} (and the families {', '.join(synthetic.FAMILIES)})")
+    elif family != "city":
+      raise ValueError(f"synthetic config {config!r} already names its world; pass a size "
+                       f"({', '.join(SIZES)}) with family={family!r}")
+    else:
+      config = named[config]
+  elif family != "city" and family != config.family:
+    raise ValueError(f"family={family!r} contradicts the custom config's family "
+                     f"{config.family!r}")
+  synthetic.family(config.family)  # Raises for an unknown family.
   data_dir = os.path.join(workdir, TFDS_SUBDIR)
   builder = MonoVifiSynthetic(data_dir=data_dir, config=config)
   from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel

@@ -91,18 +91,20 @@ class SyntheticMidframes:
     gap: frames between the two neighbours (1 or 2).
     height, width: image size.
     render_size: ``(height, width)`` to render at before the resize (None: no resize).
+    family: the world, a ``synthetic.FAMILIES`` name (that of the store it stands in for).
   """
 
   def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int,
-               render_size: Optional[Tuple[int, int]] = None):
+               render_size: Optional[Tuple[int, int]] = None, family: str = "city"):
     if gap <= 0:
       raise ValueError(f"gap must be positive, got {gap}")
     self.gap, self.height, self.width = float(gap), int(height), int(width)
     self.render_size = (self.height, self.width) if render_size is None else tuple(render_size)
-    self._scenes = [synthetic.make_scene(int(s)) for s in seeds]
+    world = synthetic.family(family)
+    self._scenes = [synthetic.make_scene(int(s), world) for s in seeds]
     self._starts = [(i, t) for i in range(len(self._scenes)) for t in range(int(frames))]
     self.split = types.SimpleNamespace(
-        name=f"synthetic worlds {list(seeds)} at a {gap:g}-frame gap")
+        name=f"synthetic {family} worlds {list(seeds)} at a {gap:g}-frame gap")
 
   def __len__(self) -> int:
     return len(self._starts)

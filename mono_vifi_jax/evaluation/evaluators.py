@@ -525,7 +525,7 @@ class SyntheticEvaluator(Evaluator):
 
   Every frame of every sequence is scored (the ends with the centre frame as
   both neighbours), also on its static and dynamic pixels. Metric scale uses
-  the world's intrinsics.
+  the world's intrinsics: the rendered family's, or each record's of a build.
   """
 
   name = "synthetic"
@@ -535,16 +535,25 @@ class SyntheticEvaluator(Evaluator):
 
   def __init__(self, data_dir: Optional[str] = None, *,
                num_sequences: int = sources.SYNTHETIC_SEQUENCES,
-               num_frames: int = sources.SYNTHETIC_FRAMES, seed_offset: int = 0, **kwargs):
+               num_frames: int = sources.SYNTHETIC_FRAMES, seed_offset: int = 0,
+               family: str = "city", **kwargs):
     """``Evaluator``'s arguments, and without ``data_dir`` the rendered split's size:
     ``num_sequences`` sequences of ``num_frames`` frames from seed
-    ``TEST_SEED_OFFSET + seed_offset`` on (``sources.synthetic_rendered``)."""
+    ``TEST_SEED_OFFSET + seed_offset`` on of the world ``family`` (a
+    ``synthetic.FAMILIES`` name; ``sources.synthetic_rendered``). A build's
+    records carry their own world."""
     if kwargs.get("gt_file"):
       raise ValueError("synthetic: has its own ground truth; gt_file is for frame stores")
     if num_sequences < 0 or num_frames < 0:
       raise ValueError(f"synthetic: num_sequences and num_frames must be >= 0, got "
                        f"{num_sequences} and {num_frames}")
+    from mono_vifi_jax.data import synthetic  # pylint: disable=import-outside-toplevel
+    if data_dir is not None and family != "city":
+      raise ValueError(f"synthetic: family={family!r} is for rendered sequences; the build "
+                       f"{data_dir} holds its own world")
+    self.world = synthetic.family(family)
     self.num_sequences, self.num_frames, self.seed_offset = num_sequences, num_frames, seed_offset
+    self.family = family
     super().__init__(data_dir, **kwargs)
 
   def _open(self) -> int:
@@ -556,21 +565,24 @@ class SyntheticEvaluator(Evaluator):
   def _samples(self, height, width):
     if self.data_dir is None:
       return sources.synthetic_rendered(self.num_sequences, self.num_frames, height, width,
-                                        self.seed_offset)
-    return sources.synthetic_from_tfds(self.data_dir, self.split or self.default_split)[1]
+                                        self.seed_offset, family=self.family)
+    return sources.synthetic_from_tfds(self.data_dir, self.split or self.default_split, height,
+                                       width)[1]
 
   def _sample_bytes(self, height, width):
     return 3 * height * width * 3 + height * width * 6  # uint8 frames, depth, two regions
 
   def describe(self, height, width):
     if self.data_dir is None:
-      return (f" synthetic: rendering {self.num_sequences} test sequences of {self.num_frames} "
-              f"frames at {height}x{width}; {sources.ENDS_NOTE}")
+      world = "" if self.family == "city" else f"{self.family} "
+      return (f" synthetic: rendering {self.num_sequences} {world}test sequences of "
+              f"{self.num_frames} frames at {height}x{width}; {sources.ENDS_NOTE}")
     return f" synthetic: {self.num_samples} frames from {self.data_dir}; {sources.ENDS_NOTE}"
 
   def intrinsics(self, height, width):
+    """The rendered family's K at ``height x width`` (samples of a build carry their own)."""
     from mono_vifi_jax.data import synthetic  # pylint: disable=import-outside-toplevel
-    return synthetic.intrinsics(height, width)[0]
+    return synthetic.intrinsics(height, width, self.world.focal_norm)[0]
 
 
 class StoreEvaluator(Evaluator):

@@ -17,8 +17,9 @@ Every source yields **samples**, plain dicts with these keys:
 * ``regions`` (synthetic only): ``{"static": bool [H, W], "dynamic": bool
   [H, W]}``, the centre frame's pixels fixed in the world and those that are
   not (moving cars, the backdrop): the paper's Table 4 split.
-* ``K`` (frame stores only): float32 ``[3, 3]`` pixel intrinsics of the centre
-  frame at the network size ``h × w`` (row 0 scaled by ``w``, row 1 by ``h``).
+* ``K``: float32 ``[3, 3]`` pixel intrinsics of the centre frame at the network
+  size ``h × w`` (row 0 scaled by ``w``, row 1 by ``h``). Frame stores; the
+  synthetic world (its family's field of view), when the network size is known.
 
 Sequence ends: a frame without a previous or a next frame (the first and last
 of a sequence) uses the centre frame as **both** neighbours (``sequence_triplets``,
@@ -57,7 +58,8 @@ def sequence_triplets(num_frames: int) -> List[Tuple[int, int, int]]:
 
 
 def sequence_samples(prefix: str, images: Sequence[np.ndarray], depths: Sequence[np.ndarray],
-                     dynamic: Optional[Sequence[np.ndarray]]) -> Iterator[Sample]:
+                     dynamic: Optional[Sequence[np.ndarray]],
+                     intrinsics: Optional[Sequence[np.ndarray]] = None) -> Iterator[Sample]:
   """The samples of one sequence, one per frame (``sequence_triplets``).
 
   Args:
@@ -66,6 +68,7 @@ def sequence_samples(prefix: str, images: Sequence[np.ndarray], depths: Sequence
     depths: T depth maps ``[H, W]`` in metres.
     dynamic: T bool ``[H, W]`` masks of the pixels that move, or None (no
       ``regions`` then).
+    intrinsics: T ``[3, 3]`` pixel K at the network size, or None (no ``K``).
 
   Yields:
     samples (module docstring), frame 0 first.
@@ -76,23 +79,27 @@ def sequence_samples(prefix: str, images: Sequence[np.ndarray], depths: Sequence
     if dynamic is not None:
       dyn = np.asarray(dynamic[c], bool)
       sample["regions"] = {"static": ~dyn, "dynamic": dyn}
+    if intrinsics is not None:
+      sample["K"] = np.asarray(intrinsics[c], np.float32)
     yield sample
 
 
 def synthetic_rendered(num_sequences: int, num_frames: int, height: int, width: int,
-                       seed_offset: int = 0) -> Iterator[Sample]:
-  """Renders the synthetic test sequences at the network size (GT at that size too).
+                       seed_offset: int = 0, family: str = "city") -> Iterator[Sample]:
+  """Renders the synthetic test sequences at the network size (GT and K at that size too).
 
   Sequence ``s`` is world ``TEST_SEED_OFFSET + seed_offset + s`` (the TFDS
-  builder's test seeds), frames ``0 .. num_frames - 1``; frames are uint8
-  ``[3, height, width, 3]``. Nothing is read from disk.
+  builder's test seeds) of family ``family`` (a ``synthetic.FAMILIES`` name),
+  frames ``0 .. num_frames - 1``; frames are uint8 ``[3, height, width, 3]``.
+  Nothing is read from disk.
   """
   from mono_vifi_jax.data import synthetic  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax.data.synthetic_tfds import TEST_SEED_OFFSET  # pylint: disable=import-outside-toplevel
+  world = synthetic.family(family)
   for s in range(num_sequences):
     seed = TEST_SEED_OFFSET + seed_offset + s
-    seq = synthetic.render_sequence(seed, num_frames, height, width)
-    yield from sequence_samples(f"{seed}", seq["image"], seq["depth"], seq["dynamic"])
+    seq = synthetic.render_sequence(seed, num_frames, height, width, world)
+    yield from sequence_samples(f"{seed}", seq["image"], seq["depth"], seq["dynamic"], seq["K"])
 
 
 def builder_dir(path: str) -> pathlib.Path:
@@ -107,11 +114,14 @@ def builder_dir(path: str) -> pathlib.Path:
   return found[0]
 
 
-def synthetic_from_tfds(path: str, split: str = "test") -> Tuple[int, Iterator[Sample]]:
+def synthetic_from_tfds(path: str, split: str = "test", height: Optional[int] = None,
+                        width: Optional[int] = None) -> Tuple[int, Iterator[Sample]]:
   """Reads a ``synthetic_tfds`` build: ``(number of frames, samples)``.
 
   The split is checked now; the samples are read lazily, sequence by sequence
-  (records of a sequence are consecutive), at the stored size, with ``regions``.
+  (records of a sequence are consecutive), at the stored size, with ``regions``,
+  and with ``height`` and ``width`` (the network size) each record's ``K`` at that
+  size (from its ``K_norm``: the build's world's field of view).
   Each call opens the build again, so the samples can be read once per call.
   """
   import tensorflow_datasets as tfds  # pylint: disable=import-outside-toplevel
@@ -126,8 +136,12 @@ def synthetic_from_tfds(path: str, split: str = "test") -> Tuple[int, Iterator[S
     for i in range(len(source) + 1):
       rec = source[i] if i < len(source) else None
       if seq and (rec is None or rec["sequence_id"] != seq[0]["sequence_id"]):
+        ks = None
+        if height is not None and width is not None:
+          scale = np.array([[width], [height], [1.0]], np.float32)
+          ks = [np.asarray(r["K_norm"], np.float32)[:3, :3] * scale for r in seq]
         yield from sequence_samples(str(seq[0]["sequence_id"]), [r["image"] for r in seq],
-                                    [r["depth"] for r in seq], [r["dynamic"] for r in seq])
+                                    [r["depth"] for r in seq], [r["dynamic"] for r in seq], ks)
         seq = []
       if rec is not None:
         seq.append(rec)
