@@ -254,3 +254,19 @@ def test_the_synthetic_evaluator_uses_the_familys_world_and_intrinsics():
   np.testing.assert_allclose(sample["K"], direct["K"][0])
   with pytest.raises(ValueError, match="unknown synthetic family"):
     evaluators.SyntheticEvaluator(num_sequences=1, num_frames=2, family="nope")
+
+
+def test_the_worlds_script_writes_a_montage_and_statistics(tmp_path):
+  script = experiment_scripts.load("worlds")
+  out = tmp_path / "worlds"
+  result = script.main(["--output", str(out), "--height", "24", "--width", "80", "--seeds", "1",
+                        "--frames", "2", "--families", "city,alley"])
+  assert set(result["families"]) == {"city", "alley"}
+  png = out / "worlds.png"
+  from PIL import Image
+  img = np.asarray(Image.open(png))
+  assert img.shape[0] > 2 * 24 and img.shape[1] >= 2 * 80
+  stats = json.loads((out / "worlds.json").read_text())
+  assert stats["families"]["alley"]["split"] == "tuning"
+  assert stats["families"]["alley"]["texture"] > 0
+  assert stats["height"] == 24 and stats["width"] == 80
