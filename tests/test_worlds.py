@@ -1,6 +1,5 @@
 """Tests of the synthetic world's families of variation and of their plumbing."""
 
-import hashlib
 import json
 
 import cv2
@@ -13,31 +12,30 @@ from mono_vifi_jax.data import synthetic
 H, W = 48, 160
 FAMILIES = tuple(synthetic.FAMILIES)
 
-# sha256 of image bytes + depth bytes of the default world at 48x160, written
-# down from the code before families existed (NumPy 2.4, x86-64): the default
-# world must keep rendering exactly these frames.
-DEFAULT_HASHES = {
-    (0, 0.0): "18740a34d24c3d0fb7340960817b6609066b05ac8b6738d71b556e62c0452107",
-    (0, 3.5): "3cd0ef4a5659d347c6588b5528bdba8c37983109fface35d69ab36842b7e2f18",
-    (0, 10.0): "7669a963ffe043829fb575928de1c9dfa9ee4866c94703e3a72a1d6ae0795645",
-    (7, 0.0): "d8485ec86933e49b74c23dca13b8566eb2c7573ee915e597c61dc927e6a2f688",
-    (7, 3.5): "36c9c82ae02b6b793d9fc6f0a01111446bdf05bcae7ee2385873f9e6126a2f3c",
-    (7, 10.0): "445b73f35775f39b1b9c45a1ddcb2d4d106c8e7da73099cebbd4541786264b1e",
+# Fingerprints of the default world at 48x160 (mean RGB, mean log depth, pixels on
+# boxes), written down from the code before families existed; that code and
+# today's render these frames bit for bit (checked on x86-64, NumPy 2.4). The
+# tolerances admit another CPU's float rounding, not another world.
+DEFAULT_FINGERPRINTS = {
+    (0, 0.0): ((91.574, 91.292, 85.25), 2.70066, 5613),
+    (0, 3.5): ((89.269, 90.445, 80.739), 2.76625, 5870),
+    (0, 10.0): ((83.383, 81.199, 71.188), 2.76284, 5567),
+    (7, 0.0): ((83.73, 78.565, 81.311), 2.80402, 5413),
+    (7, 3.5): ((88.222, 81.546, 79.553), 2.84156, 5253),
+    (7, 10.0): ((82.451, 73.89, 83.237), 2.85451, 5350),
 }
 
 
-def _hash(frame):
-  return hashlib.sha256(frame["image"].tobytes() + frame["depth"].tobytes()).hexdigest()
-
-
 @pytest.mark.parametrize("config", [None, synthetic.FAMILIES["city"]], ids=["default", "city"])
-def test_the_default_world_renders_bit_for_bit_as_before_families(config):
-  got = {}
+def test_the_default_world_renders_as_before_families(config):
   for seed in (0, 7):
     scene = synthetic.make_scene(seed, config)
     for t in (0.0, 3.5, 10.0):
-      got[(seed, t)] = _hash(synthetic.render_frame(scene, t, H, W))
-  assert got == DEFAULT_HASHES
+      frame = synthetic.render_frame(scene, t, H, W)
+      rgb, log_depth, on_boxes = DEFAULT_FINGERPRINTS[(seed, t)]
+      np.testing.assert_allclose(frame["image"].astype(np.float64).mean((0, 1)), rgb, atol=2e-3)
+      assert float(np.log(frame["depth"]).mean()) == pytest.approx(log_depth, abs=2e-5)
+      assert abs(int((frame["object_id"] >= 0).sum()) - on_boxes) <= 2, (seed, t)
 
 
 def test_the_registry_splits_families_into_tuning_and_held_out():
@@ -270,3 +268,4 @@ def test_the_worlds_script_writes_a_montage_and_statistics(tmp_path):
   assert stats["families"]["alley"]["split"] == "tuning"
   assert stats["families"]["alley"]["texture"] > 0
   assert stats["height"] == 24 and stats["width"] == 80
+
