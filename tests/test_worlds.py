@@ -269,3 +269,17 @@ def test_the_worlds_script_writes_a_montage_and_statistics(tmp_path):
   assert stats["families"]["alley"]["texture"] > 0
   assert stats["height"] == 24 and stats["width"] == 80
 
+
+def test_worker_processes_render_the_serial_frames_in_order():
+  from mono_vifi_jax.data import synthetic_tfds
+  world = synthetic.FAMILIES["van"]
+  serial = list(synthetic_tfds.render_sequences([3, 1, 2], 2, 24, 80, world, workers=1))
+  parallel = list(synthetic_tfds.render_sequences([3, 1, 2], 2, 24, 80, world, workers=2))
+  assert len(parallel) == 3
+  for a, b in zip(serial, parallel):
+    assert a.keys() == b.keys()
+    for k in a:
+      np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  np.testing.assert_array_equal(serial[0]["image"][1],
+                                synthetic.render_frame(synthetic.make_scene(3, world), 1, 24,
+                                                       80)["image"])
