@@ -370,11 +370,26 @@ def training_reader(config, train_split: frame_store.FrameSplit):
   if config.data.name != "synthetic":
     raise ValueError(f"config.data.exact_midframes needs the built-in synthetic world, not "
                      f"data.name={config.data.name!r}: a video holds no frame between two frames")
+  return _exact_midframes(config, "train", cache=True)
+
+
+def eval_reader(config, eval_split: frame_store.FrameSplit):
+  """The evaluation triplets: the store's held-out (prev, centre, next), or with
+  ``config.data.exact_midframes`` the exact (t, t + ½, t + 1) of the same held-out
+  worlds: the teacher is scored at the gap it was trained at and is used at."""
+  if not config.data.exact_midframes:
+    return triplets.TripletReader(eval_split, config.data.height, config.data.width)
+  return _exact_midframes(config, config.data.eval_split)
+
+
+def _exact_midframes(config, split: str, cache: bool = False) -> triplets.SyntheticMidframes:
+  """The exact 1-frame-gap triplets of the worlds of ``split`` of the configured store."""
   from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
   world = synthetic_tfds.world_config(config.data.synthetic_config, config.data.synthetic_family)
   return triplets.SyntheticMidframes(
-      world.seeds("train"), world.frames_per_sequence - 1, 1.0, config.data.height,
-      config.data.width, render_size=(world.height, world.width), family=world.family)
+      world.seeds(split), world.frames_per_sequence - 1, 1.0, config.data.height,
+      config.data.width, render_size=(world.height, world.width), family=world.family,
+      cache=cache)
 
 
 def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
@@ -453,13 +468,13 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
     result["weights_dir"] = _write_weights(workdir, state.params, config, step)
     writer.print(f"final IFRNet weights: {result['weights_dir']}")
     if eval_split is not None:  # every process takes part in the sharded evaluation
-      ev_reader = triplets.TripletReader(eval_split, config.data.height, config.data.width)
+      ev_reader = eval_reader(config, eval_split)
       ev = evaluate_psnr(state.params, ev_reader, size=config.model.size,
                          batch_size=_round_up(config.data.eval_batch_size, n_dev), mesh=mesh,
                          max_samples=config.data.eval_max_samples)
-      ev.update(step=step, split=eval_split.name)
+      ev.update(step=step, split=ev_reader.split.name)
       writer.write(step, {k: ev[k] for k in ("psnr", "psnr_average_baseline")}, prefix="eval/")
-      writer.print(f"eval on {eval_split.name} ({ev['num_samples']} triplets): PSNR "
+      writer.print(f"eval on {ev_reader.split.name} ({ev['num_samples']} triplets): PSNR "
                    f"{ev['psnr']:.2f} dB (IFRNet) vs {ev['psnr_average_baseline']:.2f} dB "
                    "(average of the neighbours)")
       if jax.process_index() == 0:

@@ -323,6 +323,19 @@ def test_exact_midframes_train_the_teacher_at_the_one_frame_gap(tmp_path):
     img = synthetic.render_frame(scene, t, world.height, world.width)["image"]
     want = cv2.resize(img, (c.data.width, c.data.height), interpolation=cv2.INTER_LINEAR)
     np.testing.assert_array_equal(trip[k], want)
+  # Training keeps what it rendered: the same frames again, shared between neighbouring samples.
+  np.testing.assert_array_equal(reader.triplet(4), trip)
+  np.testing.assert_array_equal(reader.triplet(5)[0], trip[2])  # t = 2 starts sample 5
+  assert len(reader._cache) == 5  # frames 1, 1.5, 2, 2.5, 3 of world 1
+  # The teacher is scored on the held-out worlds at the same gap.
+  ev = vt.eval_reader(c, None)
+  assert len(ev) == world.num_test_sequences * (world.frames_per_sequence - 1)
+  scene = synthetic.make_scene(world.seeds("test")[0])
+  img = synthetic.render_frame(scene, 0.5, world.height, world.width)["image"]
+  np.testing.assert_array_equal(
+      ev.triplet(0)[1], cv2.resize(img, (c.data.width, c.data.height),
+                                   interpolation=cv2.INTER_LINEAR))
+  assert "1-frame gap" in ev.split.name
   c.data.name = "folder"
   with pytest.raises(ValueError, match="exact_midframes needs the built-in synthetic world"):
     vt.training_reader(c, None)

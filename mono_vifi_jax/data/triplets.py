@@ -92,12 +92,18 @@ class SyntheticMidframes:
     height, width: image size.
     render_size: ``(height, width)`` to render at before the resize (None: no resize).
     family: the world, a ``synthetic.FAMILIES`` name (that of the store it stands in for).
+    cache: keep every frame rendered (each is rendered once; the frame at
+      ``t + gap`` of one sample is the first of the next). Training reads each
+      sample once per epoch, so after the first epoch nothing is rendered. At
+      64×192 the demo's 20 train worlds hold about 2,000 distinct frames (72 MB).
   """
 
   def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int,
-               render_size: Optional[Tuple[int, int]] = None, family: str = "city"):
+               render_size: Optional[Tuple[int, int]] = None, family: str = "city",
+               cache: bool = False):
     if gap <= 0:
       raise ValueError(f"gap must be positive, got {gap}")
+    self._cache = {} if cache else None
     self.gap, self.height, self.width = float(gap), int(height), int(width)
     self.render_size = (self.height, self.width) if render_size is None else tuple(render_size)
     world = synthetic.family(family)
@@ -112,14 +118,19 @@ class SyntheticMidframes:
   def triplet(self, t: int) -> np.ndarray:
     """uint8 ``[3, H, W, 3]``: frames (t, t + gap/2, t + gap) of sample ``t``'s world."""
     scene_index, start = self._starts[int(t)]
-    scene = self._scenes[scene_index]
-    frames = []
-    for k in range(3):
-      img = synthetic.render_frame(scene, start + k * self.gap / 2, *self.render_size)["image"]
-      if img.shape[:2] != (self.height, self.width):
-        img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
-      frames.append(img)
-    return np.stack(frames)
+    return np.stack([self._frame(scene_index, start + k * self.gap / 2) for k in range(3)])
+
+  def _frame(self, scene_index: int, time: float) -> np.ndarray:
+    key = (scene_index, time)
+    if self._cache is not None and key in self._cache:
+      return self._cache[key]  # dict reads and writes are atomic: safe for reader threads
+    img = synthetic.render_frame(self._scenes[scene_index], time, *self.render_size)["image"]
+    if img.shape[:2] != (self.height, self.width):
+      img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+    if self._cache is not None:
+      img.setflags(write=False)  # shared by every sample that holds this frame
+      self._cache[key] = img
+    return img
 
 
 @dataclasses.dataclass(frozen=True)
