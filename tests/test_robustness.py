@@ -76,7 +76,15 @@ def test_quick_robustness_run_writes_its_table(tmp_path):
   assert (r["family"], r["seed"]) == ("plain", 0) and r["seconds"] > 0
   assert 0 < r["single"] < 10 and 0 < r["constant"] < 10
   assert saved["config"]["data"]["synthetic_family"] == "city"  # the recipe as given
-  with open(tmp_path / "rb" / "plain" / "seed_0" / "config.json") as f:
+  run_dir = tmp_path / "rb" / "plain" / "seed_0"
+  with open(run_dir / "config.json") as f:
     assert json.load(f)["data"]["synthetic_family"] == "plain"
+  # The final table reuses the end-of-training evaluation: the same numbers as logged.
+  with open(run_dir / "metrics.jsonl") as f:
+    logged = [json.loads(line) for line in f if "eval/single/abs_rel" in line][-1]
+  with open(run_dir / "results.json") as f:
+    table = json.load(f)
+  for model, key in (("single", "single-frame (trained)"), ("multi", "multi-frame (trained)")):
+    assert table[key]["metrics"]["abs_rel"] == logged[f"eval/{model}/abs_rel"]
   for name in ("robustness.md", "robustness.png"):
     assert (tmp_path / "rb" / name).exists(), name
