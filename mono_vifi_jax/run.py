@@ -317,13 +317,18 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
   evaluator = test_set_evaluator(config, workdir)
   benchmarks = benchmark_evaluators(config)
 
+  last_eval = {}  # {step: the trained model's test disparities} of the latest evaluation
+
   def evaluate_fn(state, nets, step):
-    del nets, step
+    del nets
     variables = eval_variables(variables_from_state(state), config, state.vfi)
     out = {}
     if evaluator is not None:
-      res = evaluator.evaluate(variables)
-      out.update({f"{m}/{k}": v for m, acc in res.items() for k, v in acc.means().items()})
+      disps = evaluator.disparities(variables)
+      last_eval.clear()
+      last_eval[int(step)] = disps
+      for m, key in (("single", "disp"), ("multi", "disp_mf")):
+        out.update({f"{m}/{k}": v for k, v in evaluator.score(disps[key]).means().items()})
     out.update(evaluate_benchmarks(benchmarks, variables, config))
     return out
 
@@ -347,8 +352,9 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
   print(f"\nevaluating on the held-out {config.data.test_split!r} split: its "
         f"{len(evaluator.gts)} interior frames (a frame is scored when it has a previous and a "
         "next one, which the multi-frame model needs) ...", flush=True)
-  trained_eval = eval_variables(variables_from_state(state), config, state.vfi)
-  disps = evaluator.disparities(trained_eval)
+  disps = last_eval.get(int(jax.device_get(state.step)))  # the end-of-training evaluation's
+  if disps is None:
+    disps = evaluator.disparities(eval_variables(variables_from_state(state), config, state.vfi))
   results = {"single-frame (trained)": evaluator.score(disps["disp"]),
              "multi-frame (trained)": evaluator.score(disps["disp_mf"])}
   nets = trainer.build_networks(config)
