@@ -7,8 +7,7 @@ pre-trains a small IFRNet on it (``configs/vfi.py:synthetic``), trains
 Mono-ViFI with it as the frozen teacher, and evaluates single- and multi-frame
 depth on the held-out sequences next to two baselines. Deliberate differences
 from the official recipe, for a 2-core CPU and 15 minutes: IFRNet-S (not -L) as
-the training teacher (600 pre-training steps on the world's exact middle frames
-t + ½, the gap the teacher is used at), 64×192 inputs, batch 2, and —
+the training teacher (150 pre-training steps), 64×192 inputs, batch 2, and —
 since the networks start from scratch, not from ImageNet weights — 400 warm-up
 steps on the monocular objective alone at lr 1e-3 (the depth decoder at 1e-4),
 with the pose decoder started as a constant forward motion
@@ -29,9 +28,5 @@ def get_config(arg=None):
   c.data.height, c.data.width = 64, 192
   c.data.batch_size = 2
   common.from_scratch(c)
-  # Supervised at the 1-frame gap it is used at, the teacher beats frame averaging there
-  # (docs/demo.md); a video store has no middle frames, so the folder recipe keeps 150 steps.
-  c.teacher.pretrain_exact_midframes = True
-  c.teacher.pretrain_steps = 600
   c.data.num_workers = 2
   return c

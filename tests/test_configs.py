@@ -56,15 +56,12 @@ def test_vfi_configs_load(variant):
 
 
 def test_folder_scratch_is_the_demo_recipe_on_a_folder_store():
-  """configs/folder.py:scratch differs from the built-in demo only in its data and name, and
-  in the teacher's pre-training, which only the built-in world can give exact middle frames."""
+  """configs/folder.py:scratch differs from the built-in demo only in its data and name."""
   from configs import folder, synthetic_demo  # pylint: disable=import-outside-toplevel
   flat = lambda c: cli.config_fields(c)
   scratch, demo = flat(folder.get_config("scratch")), flat(synthetic_demo.get_config())
   differ = {k for k in demo if scratch[k] != demo[k]}
-  assert differ == {"name", "data.name", "data.num_workers", "teacher.pretrain_exact_midframes",
-                    "teacher.pretrain_steps"}, differ
-  assert (scratch["teacher.pretrain_steps"], demo["teacher.pretrain_steps"]) == (150, 600)
+  assert differ == {"name", "data.name", "data.num_workers"}, differ
   assert scratch["data.name"] == "folder" and scratch["teacher.pretrain"]
   # The plain one is official: one phase, the Mono-ViFI objective at optim.lr.
   assert folder.get_config().phases.to_dict() == {"main": common.phase("mono_vifi").to_dict()}
