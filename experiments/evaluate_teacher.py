@@ -4,7 +4,8 @@
   python experiments/evaluate_teacher.py --random_init --vfi_size small --height 64 --width 192
 
 For each gap (frames between the two neighbours), it renders triplets
-``(t, t + gap/2, t + gap)`` of the synthetic test worlds at the network size and
+``(t, t + gap/2, t + gap)`` of the synthetic test worlds at the network size (or
+at ``--render_size``, resized as a store's frames are for training) and
 prints the PSNR of IFRNet's interpolated frame and of the neighbours' average
 against the exact middle frame (``data.triplets.SyntheticMidframes``,
 ``vfi_training.evaluate_psnr``). Gap 2 is what a real video can score (the
@@ -38,6 +39,9 @@ def define_flags(fv: flags.FlagValues) -> None:
   flags.DEFINE_string("synthetic_family", "city", "their world: a synthetic.FAMILIES name "
                       "(docs/worlds.md)", flag_values=fv)
   flags.DEFINE_integer("frames", 24, "start frames per world", flag_values=fv)
+  flags.DEFINE_string("render_size", "", "HxW to render at, then resized to the network size as "
+                      "a store's frames are for training (e.g. 96x320, the 'small' store the demo "
+                      "trains on); empty: render at the network size", flag_values=fv)
   flags.DEFINE_integer("batch_size", 8, "batch size", flag_values=fv)
   flags.DEFINE_string("output", None, "write the table here as JSON", flag_values=fv)
 
@@ -49,10 +53,21 @@ def _gaps(values):
     raise cli.UsageError(f"--gaps {','.join(values)}: expected comma-separated numbers") from None
 
 
+def _render_size(value):
+  if not value:
+    return None
+  try:
+    h, w = (int(v) for v in value.lower().split("x"))
+  except ValueError:
+    raise cli.UsageError(f"--render_size {value}: expected HxW, e.g. 96x320") from None
+  return h, w
+
+
 def main(argv=None) -> dict:
   """Prints and returns ``{"rows": [{"gap", "psnr", "psnr_average_baseline", ...}], ...}``."""
   args = cli.parse_flags(define_flags, argv, __doc__)
   gaps = _gaps(args.gaps)
+  render_size = _render_size(args.render_size)
   # pylint: disable=import-outside-toplevel
   import jax
   from mono_vifi_jax import pretrained_io, training, vfi_training
@@ -75,19 +90,22 @@ def main(argv=None) -> dict:
   batch = max(args.batch_size // mesh.devices.size, 1) * mesh.devices.size
   seeds = [synthetic_tfds.TEST_SEED_OFFSET + i for i in range(args.worlds)]
   rows = []
-  print(f"IFRNet-{size} at {width}x{height}, {args.worlds} synthetic {args.synthetic_family} test "
-        f"worlds x {args.frames} triplets per gap")
+  rendered = (f", rendered at {render_size[1]}x{render_size[0]} and resized" if render_size
+              else "")
+  print(f"IFRNet-{size} at {width}x{height}{rendered}, {args.worlds} synthetic "
+        f"{args.synthetic_family} test worlds x {args.frames} triplets per gap")
   print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8}")
   for gap in gaps:
     start = time.time()
     reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width,
-                                         family=args.synthetic_family)
+                                         render_size=render_size, family=args.synthetic_family)
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
            "seconds": round(time.time() - start, 1)}
     rows.append(row)
     print(f"{gap:>5g} {ev['psnr']:>10.2f} {ev['psnr_average_baseline']:>11.2f} {row['gain']:>+8.2f}")
-  result = {"vfi_size": size, "height": height, "width": width, "family": args.synthetic_family,
+  result = {"vfi_size": size, "height": height, "width": width, "render_size": render_size,
+            "family": args.synthetic_family,
             "worlds": seeds,
             "frames": args.frames, "rows": rows, "devices": jax.device_count()}
   if args.output:

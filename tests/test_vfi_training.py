@@ -301,6 +301,15 @@ def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(
   # Half the motion: the neighbours' average is closer to the middle frame at the 1-frame gap.
   assert res["rows"][0]["psnr_average_baseline"] > res["rows"][1]["psnr_average_baseline"]
   assert "IFRNet-small at 160x48" in capsys.readouterr().out
+  # Rendered at a store's size and resized, as the teacher's training frames are.
+  resized = tool.main(["--random_init", "--vfi_size", "small", "--height", "48", "--width", "160",
+                       "--worlds", "1", "--frames", "2", "--batch_size", "2", "--gaps", "1",
+                       "--render_size", "96x320"])
+  assert resized["render_size"] == (96, 320) and resized["rows"][0]["num_samples"] == 2
+  assert resized["rows"][0]["psnr_average_baseline"] != res["rows"][0]["psnr_average_baseline"]
+  assert "rendered at 320x96 and resized" in capsys.readouterr().out
+  with pytest.raises(cli.UsageError, match="--render_size 96: expected HxW"):
+    tool.main(["--random_init", "--render_size", "96"])
   with pytest.raises(SystemExit) as exit_info:
     cli.run(tool.main, ["--random_init", "--vfi_weights", "x"])
   assert exit_info.value.code == 1
