@@ -204,3 +204,19 @@ def from_scratch(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   c.checkpoint_every = 250
   c.evals.every_epochs = 100  # evaluate once, at the end (time)
   return c
+
+
+def smoke_test(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """A copy of a built-in-world config shrunk to a smoke test (the scripts' ``--quick``): the
+  tiny world at 32×64, an untrained teacher, logs and one picture at every step. The steps
+  are the caller's to set."""
+  c = config.copy_and_resolve_references()
+  c.data.synthetic_config = "tiny"
+  c.data.height, c.data.width = 32, 64
+  c.data.num_workers = 1
+  c.teacher.pretrain = False
+  c.teacher.allow_random = True
+  c.log_every = 1
+  c.keep_checkpoints = 1
+  c.evals.num_vis = 1
+  return c

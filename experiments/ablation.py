@@ -67,25 +67,15 @@ def define_flags(fv: flags.FlagValues) -> None:
                        "phases.main.start).", flag_values=fv)
   flags.DEFINE_integer("arm_steps", 300, "Steps of every arm after the warm-up.", flag_values=fv)
   flags.DEFINE_list("arms", list(ARMS), f"Arms to train, of {', '.join(ARMS)}.", flag_values=fv)
-  flags.DEFINE_string("compilation_cache", cli.COMPILATION_CACHE_DIR, "Directory of compiled "
-                      "programs kept for the next run of the same program ('' : off; "
-                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
+  cli.define_compilation_cache(fv)
   flags.DEFINE_boolean("quick", False, "A smoke test: the tiny world at 32x64, an untrained "
                        "teacher, 2 warm-up steps and 1 step per arm.", flag_values=fv)
 
 
 def quick(config):
-  """``config`` shrunk to a smoke test (``--quick``)."""
-  c = config.copy_and_resolve_references()
-  c.data.synthetic_config = "tiny"
-  c.data.height, c.data.width = 32, 64
-  c.data.num_workers = 1
-  c.teacher.pretrain = False
-  c.teacher.allow_random = True
-  c.log_every = 1
-  c.keep_checkpoints = 1
-  c.evals.num_vis = 1
-  return c
+  """``config`` shrunk to a smoke test (``--quick``; its steps are the flags')."""
+  from configs import common  # pylint: disable=import-outside-toplevel
+  return common.smoke_test(config)
 
 
 def warmup_config(config, warmup_steps: int):

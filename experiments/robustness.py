@@ -52,27 +52,18 @@ def define_flags(fv: flags.FlagValues) -> None:
                     f"World families to run, of {', '.join(synthetic.FAMILIES)}.", flag_values=fv)
   flags.DEFINE_list("seeds", ["0", "1", "2"], "Run seeds (config.seed) for every family.",
                     flag_values=fv)
-  flags.DEFINE_string("compilation_cache", cli.COMPILATION_CACHE_DIR, "Directory of compiled "
-                      "programs kept for the next run of the same program ('' : off; "
-                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
+  cli.define_compilation_cache(fv)
   flags.DEFINE_boolean("quick", False, "A smoke test: the tiny world at 32x64, an untrained "
                        "teacher, 2 warm-up steps and 1 Mono-ViFI step.", flag_values=fv)
 
 
 def quick(config):
-  """``config`` shrunk to a smoke test (``--quick``)."""
-  c = config.copy_and_resolve_references()
-  c.data.synthetic_config = "tiny"
-  c.data.height, c.data.width = 32, 64
-  c.data.num_workers = 1
-  c.teacher.pretrain = False
-  c.teacher.allow_random = True
+  """``config`` shrunk to a smoke test (``--quick``): 2 warm-up steps and 1 of the main phase."""
+  from configs import common  # pylint: disable=import-outside-toplevel
+  c = common.smoke_test(config)
   if "warmup" in c.phases and "main" in c.phases:
     c.phases.main.start = 2
   c.optim.total_steps = 3
-  c.log_every = 1
-  c.keep_checkpoints = 1
-  c.evals.num_vis = 1
   return c
 
 

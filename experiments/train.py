@@ -38,9 +38,7 @@ def define_flags(fv: flags.FlagValues) -> None:
                        "as it is).", flag_values=fv)
   flags.DEFINE_string("coordinator", "", "host:port of process 0 (multi-host).", flag_values=fv)
   flags.DEFINE_integer("num_processes", 1, "Number of processes (multi-host).", flag_values=fv)
-  flags.DEFINE_string("compilation_cache", cli.COMPILATION_CACHE_DIR, "Directory of compiled "
-                      "programs kept for the next run of the same program ('' : off; "
-                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
+  cli.define_compilation_cache(fv)
   flags.DEFINE_integer("process_id", 0, "This process's index (multi-host).", flag_values=fv)
 
 

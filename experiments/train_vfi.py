@@ -24,9 +24,7 @@ def define_flags(fv: flags.FlagValues) -> None:
                          lock_config=True)
   flags.DEFINE_string("workdir", None, "run directory (created; resumed if it exists)",
                       flag_values=fv)
-  flags.DEFINE_string("compilation_cache", cli.COMPILATION_CACHE_DIR, "Directory of compiled "
-                      "programs kept for the next run of the same program ('' : off; "
-                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
+  cli.define_compilation_cache(fv)
   flags.mark_flags_as_required(["config", "workdir"], flag_values=fv)
   # Orbax logs several INFO lines per checkpoint; the progress bar says enough.
   flags.DEFINE_integer("verbosity", -1, "absl logging: -1 warnings and errors, 0 also info, "

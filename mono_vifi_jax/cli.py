@@ -228,6 +228,14 @@ def parse_flags(define: Callable[[flags.FlagValues], Any], argv: Optional[Sequen
   return types.SimpleNamespace(**flag_values.flag_values_dict(), **dict(zip(positional, rest)))
 
 
+def define_compilation_cache(fv) -> None:
+  """``--compilation_cache``: where a training entry point keeps its compiled programs
+  (``xla_options.use_compilation_cache``)."""
+  flags.DEFINE_string("compilation_cache", COMPILATION_CACHE_DIR, "Directory of compiled "
+                      "programs kept for the next run of the same program ('' : off; "
+                      "JAX_COMPILATION_CACHE_DIR wins).", flag_values=fv)
+
+
 def define_config_file(name: str, default: Optional[str], help_string: str,
                        flag_values: flags.FlagValues, **kwargs) -> flags.FlagHolder:
   """``config_flags.DEFINE_config_file`` whose ``--<name>.<field>`` overrides are checked first.
