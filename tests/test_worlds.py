@@ -1,6 +1,11 @@
 """Tests of the synthetic world's families of variation and of their plumbing."""
 
 import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
 
 import cv2
 import numpy as np
@@ -10,6 +15,7 @@ import experiment_scripts
 from mono_vifi_jax.data import synthetic
 
 H, W = 48, 160
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAMILIES = tuple(synthetic.FAMILIES)
 
 # Fingerprints of the default world at 48x160 (mean RGB, mean log depth, pixels on
@@ -271,10 +277,9 @@ def test_the_worlds_script_writes_a_montage_and_statistics(tmp_path):
 
 
 def test_worker_processes_render_the_serial_frames_in_order():
-  from mono_vifi_jax.data import synthetic_tfds
   world = synthetic.FAMILIES["van"]
-  serial = list(synthetic_tfds.render_sequences([3, 1, 2], 2, 24, 80, world, workers=1))
-  parallel = list(synthetic_tfds.render_sequences([3, 1, 2], 2, 24, 80, world, workers=2))
+  serial = list(synthetic.render_sequences([3, 1, 2], 2, 24, 80, world, workers=1))
+  parallel = list(synthetic.render_sequences([3, 1, 2], 2, 24, 80, world, workers=2))
   assert len(parallel) == 3
   for a, b in zip(serial, parallel):
     assert a.keys() == b.keys()
@@ -283,3 +288,48 @@ def test_worker_processes_render_the_serial_frames_in_order():
   np.testing.assert_array_equal(serial[0]["image"][1],
                                 synthetic.render_frame(synthetic.make_scene(3, world), 1, 24,
                                                        80)["image"])
+
+
+@pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"),
+                    reason="needs Linux's /proc children lists")
+def test_render_workers_end_when_their_parent_is_killed(tmp_path):
+  script = tmp_path / "build.py"
+  script.write_text(textwrap.dedent("""
+      from mono_vifi_jax.data import synthetic
+      if __name__ == "__main__":  # spawned workers import this file too
+        gen = synthetic.render_sequences(range(8), 400, 96, 320, synthetic.SceneConfig(),
+                                         workers=2)
+        next(gen)  # does not return in time: 400 frames per sequence
+  """))
+  child = subprocess.Popen([sys.executable, str(script)], cwd=ROOT)
+  try:
+    workers, deadline = [], time.time() + 60
+    while time.time() < deadline and len(workers) < 2:
+      time.sleep(0.5)
+      with open(f"/proc/{child.pid}/task/{child.pid}/children") as f:
+        pids = f.read().split()
+      workers = [int(p) for p in pids if _is_render_worker(int(p))]
+    assert len(workers) == 2, pids
+  finally:
+    child.kill()
+    child.wait()
+  deadline = time.time() + 20
+  while time.time() < deadline and any(_alive(p) for p in workers):
+    time.sleep(0.5)
+  assert not any(_alive(p) for p in workers), workers
+
+
+def _is_render_worker(pid):
+  try:
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+      return b"spawn_main" in f.read()
+  except OSError:
+    return False
+
+
+def _alive(pid):
+  try:
+    with open(f"/proc/{pid}/stat") as f:
+      return f.read().split()[2] != "Z"
+  except OSError:
+    return False

@@ -61,8 +61,14 @@ world); ``TUNING_FAMILIES`` and ``HELD_OUT_FAMILIES`` split them for tuning a
 recipe on some and reporting it on genuinely different others.
 """
 
+import collections
+import concurrent.futures
 import dataclasses
-from typing import Any, Dict, Optional, Tuple
+import multiprocessing
+import os
+import threading
+import time
+from typing import Any, Dict, Iterator, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -1132,6 +1138,54 @@ def render_sequence(seed: int, num_frames: int, height: int, width: int,
   out = {key: np.stack([fr[key] for fr in frames]) for key in frames[0]}
   out["frame_index"] = np.arange(start, start + num_frames, dtype=np.int32)
   return out
+
+
+def exit_with_parent(parent_pid: int, poll_seconds: float = 1.0) -> None:
+  """A worker's initializer: the worker ends itself when ``parent_pid`` is gone (a build
+  interrupted by a kill leaves no rendering processes behind)."""
+
+  def watch():
+    while os.getppid() == parent_pid:
+      time.sleep(poll_seconds)
+    os._exit(1)  # pylint: disable=protected-access
+
+  threading.Thread(target=watch, daemon=True).start()
+
+
+# Builds of at least this many pixels (frames x H x W) render in worker processes.
+PARALLEL_MIN_PIXELS = 4_000_000
+
+
+def render_sequences(seeds: Sequence[int], num_frames: int, height: int, width: int,
+                     world: SceneConfig, workers: Optional[int] = None
+                     ) -> Iterator[Dict[str, np.ndarray]]:
+  """``render_sequence`` of every seed, in order, rendered ``workers`` at a time.
+
+  Worker processes are spawned (a fresh interpreter each, which imports only
+  NumPy and ``synthetic``), so they are safe beside JAX's threads; each
+  renders whole sequences, and at most two per worker wait to be consumed.
+  The frames are those of a serial render, bit for bit. ``workers`` None: one
+  per CPU core for builds of ``PARALLEL_MIN_PIXELS`` or more, else serial.
+  """
+  seeds = [int(s) for s in seeds]
+  if workers is None:
+    big = len(seeds) * num_frames * height * width >= PARALLEL_MIN_PIXELS
+    workers = min(os.cpu_count() or 1, len(seeds)) if big else 1
+  if workers <= 1:
+    for seed in seeds:
+      yield render_sequence(seed, num_frames, height, width, world)
+    return
+  ctx = multiprocessing.get_context("spawn")
+  with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=exit_with_parent,
+                                              initargs=(os.getpid(),)) as pool:
+    pending = collections.deque()
+    for seed in seeds:
+      pending.append(pool.submit(render_sequence, seed, num_frames, height, width,
+                                 world))
+      if len(pending) >= 2 * workers:
+        yield pending.popleft().result()
+    while pending:
+      yield pending.popleft().result()
 
 
 # ----------------------------------------------------------------------------

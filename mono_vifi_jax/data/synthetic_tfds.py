@@ -41,14 +41,11 @@ Features of a record:
   num_frames: int32, frames in the sequence.
 """
 
-import collections
-import concurrent.futures
 import dataclasses
 import functools
 import io
-import multiprocessing
 import os
-from typing import Dict, Iterator, Optional, Sequence, Union
+from typing import Union
 
 from etils import epath
 import numpy as np
@@ -169,7 +166,7 @@ class MonoVifiSynthetic(tfds.core.GeneratorBasedBuilder):
 
   def _generate_examples(self, seeds):
     cfg = self.builder_config
-    sequences = render_sequences(seeds, cfg.frames_per_sequence, cfg.height, cfg.width,
+    sequences = synthetic.render_sequences(seeds, cfg.frames_per_sequence, cfg.height, cfg.width,
                                  synthetic.family(cfg.family))
     for seed, seq in zip(seeds, sequences):
       for t in range(cfg.frames_per_sequence):
@@ -185,41 +182,6 @@ class MonoVifiSynthetic(tfds.core.GeneratorBasedBuilder):
             "frame_index": t,
             "num_frames": cfg.frames_per_sequence,
         }
-
-
-# Builds of at least this many pixels (frames x H x W) render in worker processes.
-PARALLEL_MIN_PIXELS = 4_000_000
-
-
-def render_sequences(seeds: Sequence[int], num_frames: int, height: int, width: int,
-                     world: synthetic.SceneConfig, workers: Optional[int] = None
-                     ) -> Iterator[Dict[str, np.ndarray]]:
-  """``synthetic.render_sequence`` of every seed, in order, rendered ``workers`` at a time.
-
-  Worker processes are spawned (a fresh interpreter each, which imports only
-  NumPy and ``synthetic``), so they are safe beside JAX's threads; each
-  renders whole sequences, and at most two per worker wait to be consumed.
-  The frames are those of a serial render, bit for bit. ``workers`` None: one
-  per CPU core for builds of ``PARALLEL_MIN_PIXELS`` or more, else serial.
-  """
-  seeds = [int(s) for s in seeds]
-  if workers is None:
-    big = len(seeds) * num_frames * height * width >= PARALLEL_MIN_PIXELS
-    workers = min(os.cpu_count() or 1, len(seeds)) if big else 1
-  if workers <= 1:
-    for seed in seeds:
-      yield synthetic.render_sequence(seed, num_frames, height, width, world)
-    return
-  ctx = multiprocessing.get_context("spawn")
-  with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-    pending = collections.deque()
-    for seed in seeds:
-      pending.append(pool.submit(synthetic.render_sequence, seed, num_frames, height, width,
-                                 world))
-      if len(pending) >= 2 * workers:
-        yield pending.popleft().result()
-    while pending:
-      yield pending.popleft().result()
 
 
 def prepare(workdir: str, config: Union[str, SyntheticConfig] = "tiny",
