@@ -264,7 +264,7 @@ def test_help_lists_every_flag(capsys):
       "weights", "vfi_weights", "dataset", "data_dir", "split", "gt_file", "model", "vfi_size",
       "height", "width", "batch_size", "post_process", "align_corners", "scale", "ratio_from",
       "camera_height", "num_vis", "max_images", "output", "synthetic_sequences",
-      "synthetic_frames", "synthetic_seed_offset"]
+      "synthetic_frames", "synthetic_seed_offset", "synthetic_family"]
   with pytest.raises(SystemExit) as exit_info:
     script.main(["--help"])
   assert exit_info.value.code == 0
