@@ -185,9 +185,10 @@ class TestSetEvaluator:
   def score(self, disps: np.ndarray) -> metrics_lib.MetricAccumulator:
     return protocols.evaluate_split(self.protocol, list(disps), self.gts)
 
-  def evaluate(self, variables: Mapping[str, Any]) -> Dict[str, metrics_lib.MetricAccumulator]:
+  def evaluate(self, variables: Mapping[str, Any]):
+    """``({"single", "multi"}: accumulators, the disparities they score)``."""
     out = self.disparities(variables)
-    return {"single": self.score(out["disp"]), "multi": self.score(out["disp_mf"])}
+    return {"single": self.score(out["disp"]), "multi": self.score(out["disp_mf"])}, out
 
 
 def test_set_evaluator(config, workdir: str) -> Optional[TestSetEvaluator]:
@@ -324,11 +325,10 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
     variables = eval_variables(variables_from_state(state), config, state.vfi)
     out = {}
     if evaluator is not None:
-      disps = evaluator.disparities(variables)
+      res, disps = evaluator.evaluate(variables)
       last_eval.clear()
       last_eval[int(step)] = disps
-      for m, key in (("single", "disp"), ("multi", "disp_mf")):
-        out.update({f"{m}/{k}": v for k, v in evaluator.score(disps[key]).means().items()})
+      out.update({f"{m}/{k}": v for m, acc in res.items() for k, v in acc.means().items()})
     out.update(evaluate_benchmarks(benchmarks, variables, config))
     return out
 
