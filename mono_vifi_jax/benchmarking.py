@@ -82,7 +82,7 @@ def compile_step(config, devices=None, batch_size=None):
   # pylint: disable=import-outside-toplevel
   import jax
   from mono_vifi_jax import train_step as ts
-  from mono_vifi_jax import trainer, training
+  from mono_vifi_jax import trainer, training, xla_options
   from mono_vifi_jax.data import fake
 
   nets = trainer.build_networks(config)
@@ -105,7 +105,9 @@ def compile_step(config, devices=None, batch_size=None):
       fake.random_batch(config.data.height, config.data.width, batch_size), sharded)
   t0 = time.time()
   compiled = step.lower(state, batch).compile()
-  return compiled, state, batch, time.time() - t0
+  seconds = time.time() - t0
+  xla_options.release_host_memory()  # as the trainer does after each compile
+  return compiled, state, batch, seconds
 
 
 # Bytes per element of the HLO element types a collective may move.

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mono_vifi_jax import metric_writer
+from mono_vifi_jax import metric_writer, xla_options
 
 Array = jax.Array
 PyTree = Any
@@ -311,6 +311,7 @@ def train_loop(state: PyTree, batches: Iterator[Mapping[str, Array]], *,
     if fn not in compiled:
       t_compile = time.time()
       compiled[fn] = fn.lower(state, batch).compile()
+      xla_options.release_host_memory()  # the compiler's freed heap, before the step's buffers
       writer.print(f"compiled the {name} train step in {time.time() - t_compile:.1f} s")
       host_barrier(f"train_step_compiled_{len(compiled)}")
     with jax.transfer_guard("disallow"):

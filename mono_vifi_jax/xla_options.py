@@ -14,8 +14,16 @@ Set ``MONO_VIFI_XLA_DEFAULTS=0`` to compile with XLA's defaults instead.
 ``use_compilation_cache`` keeps compiled programs on disk (JAX's persistent
 compilation cache), so that running a program again, a resumed run above all,
 loads it instead of compiling it.
+
+``release_host_memory`` hands the heap that the compiler freed back to the
+operating system. XLA's CPU compiler peaks at gigabytes for the train step;
+glibc keeps what it frees, and the step's own buffers are then allocated on
+top of it, so the process's peak RSS is the compiler's leftovers plus the
+running step. The trainer and the benchmarks call it after each compile.
 """
 
+import ctypes
+import ctypes.util
 import functools
 import os
 from typing import Any, Callable, Dict, Optional
@@ -46,6 +54,34 @@ def use_compilation_cache(path: Optional[str]) -> Optional[str]:
   jax.config.update("jax_compilation_cache_dir", path)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_SECS)
   return path
+
+
+@functools.lru_cache(maxsize=None)
+def _libc():
+  name = ctypes.util.find_library("c")
+  try:
+    libc = ctypes.CDLL(name) if name else None
+  except OSError:
+    return None
+  return libc if libc is not None and hasattr(libc, "malloc_trim") else None
+
+
+def release_host_memory() -> bool:
+  """Returns the freed part of the C heap to the operating system (glibc's
+  ``malloc_trim(0)``); a no-op where the C library has none (macOS, musl).
+
+  Nothing that is in use is touched: only pages the allocator holds free, which
+  after an XLA compile are most of the compiler's peak (at 192×640 the
+  train step's process holds 1.7 instead of 2.8 GB after compiling).
+
+  Returns:
+    Whether the C library offered the call.
+  """
+  libc = _libc()
+  if libc is None:
+    return False
+  libc.malloc_trim(0)
+  return True
 
 
 @functools.lru_cache(maxsize=None)

@@ -1,5 +1,6 @@
-"""``xla_options.jit``: the CPU compile options at top level, a plain jit when nested."""
+"""``xla_options``: the CPU compile options at top level, a plain jit when nested; the heap release."""
 
+import ctypes
 import os
 import pathlib
 import subprocess
@@ -8,6 +9,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mono_vifi_jax import xla_options
 
@@ -91,3 +93,28 @@ def test_the_compilation_cache_keeps_a_compiled_program(tmp_path):
   assert outs[0] == outs[1] and outs[0][0] == str(cache)
   assert first and sorted(p.name for p in cache.iterdir()) == first  # read, not written again
   assert xla_options.use_compilation_cache("") in (None, os.environ.get("JAX_COMPILATION_CACHE_DIR"))
+
+
+def _rss_bytes():
+  with open("/proc/self/statm") as f:
+    return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or xla_options._libc() is None,
+                    reason="needs glibc's malloc_trim")
+def test_release_host_memory_returns_the_freed_heap():
+  """Small blocks freed below a block still in use stay in the process until the heap is trimmed."""
+  libc = xla_options._libc()
+  libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+  libc.free.argtypes = [ctypes.c_void_p]
+  blocks = [libc.malloc(4096) for _ in range(40_000)]  # ~160 MB on the heap, not mmap'd
+  for b in blocks:
+    ctypes.memset(b, 1, 4096)  # touched, so resident
+  keep = libc.malloc(4096)  # holds the heap's top, so free() alone cannot shrink it
+  for b in blocks:
+    libc.free(b)
+  before = _rss_bytes()
+  assert xla_options.release_host_memory()
+  after = _rss_bytes()
+  libc.free(keep)
+  assert before - after > 100 * 2 ** 20, (before, after)
