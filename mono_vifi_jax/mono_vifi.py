@@ -34,6 +34,7 @@ from typing import Any, Dict, Mapping, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mono_vifi_jax import affine, geometry, intrinsics, losses, xla_options
 from mono_vifi_jax.models import backbones
@@ -238,9 +239,19 @@ def _stacked_calls(module, variables, xs, *, train: bool, rngs=None, data_shards
 
 
 def _take(tree, idx):
-  """Selects calls ``idx`` along the leading axis of every leaf."""
-  idx = jnp.asarray(idx)
-  return jax.tree_util.tree_map(lambda x: x[idx], tree)
+  """Selects calls ``idx`` (a static int or sequence of ints) along the leading axis of every leaf.
+
+  Static slices, not a gather: the gradient of a gather is a scatter-add into a
+  zero buffer of the whole stack, which XLA allocates early and holds through
+  the backward pass (two such buffers at the encoder's first level cost 0.25 GB
+  at 192×640); the gradient of slices is a sum of pads.
+  """
+  if isinstance(idx, (int, np.integer)):
+    return jax.tree_util.tree_map(lambda x: x[int(idx)], tree)
+  idx = tuple(int(i) for i in idx)
+  if idx == tuple(range(idx[0], idx[0] + len(idx))):
+    return jax.tree_util.tree_map(lambda x: x[idx[0]:idx[0] + len(idx)], tree)
+  return jax.tree_util.tree_map(lambda x: jnp.stack([x[i] for i in idx]), tree)
 
 
 TARGETS = ("0", "nt", "pt")  # t, t−½, t+½
