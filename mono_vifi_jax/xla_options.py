@@ -9,6 +9,12 @@ set to empty (no YNNPACK fusions) when the backend is the CPU and this jaxlib
 knows the option; GPU and TPU compiles are unchanged. The option changes which
 kernels run, not what is computed (results agree to float32 rounding).
 
+It also sets ``xla_cpu_scheduler_type`` to ``CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED``:
+XLA's default CPU schedule orders the train step for concurrency and holds
+more intermediate buffers at once (the ResNet18 step at 192×640, batch 2: 5.20
+instead of 4.23 GB of them, at the same speed; docs/performance.md). Each
+option is probed on its own and left out where this jaxlib does not know it.
+
 Set ``MONO_VIFI_XLA_DEFAULTS=0`` to compile with XLA's defaults instead.
 
 ``use_compilation_cache`` keeps compiled programs on disk (JAX's persistent
@@ -31,7 +37,8 @@ from typing import Any, Callable, Dict, Optional
 import jax
 import jax.numpy as jnp
 
-CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "",
+               "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 CACHE_MIN_COMPILE_SECS = 2.0  # programs that compile faster are not written
 
 
@@ -89,14 +96,17 @@ def compiler_options() -> Optional[Dict[str, str]]:
   """The options for the default backend (probed once per process), or None."""
   if os.environ.get("MONO_VIFI_XLA_DEFAULTS", "1") == "0" or jax.default_backend() != "cpu":
     return None
-  try:  # an option this jaxlib does not know is an error at compile time
-    # Lowered and compiled on its own, so that a first call made while another
-    # function is being traced probes the same (a nested jit may not take options).
-    jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).trace(
-        jax.ShapeDtypeStruct((), jnp.float32)).lower().compile()
-  except Exception:  # pylint: disable=broad-except
-    return None
-  return dict(CPU_OPTIONS)
+  known = {}
+  for name, value in CPU_OPTIONS.items():
+    try:  # an option this jaxlib does not know is an error at compile time
+      # Lowered and compiled on its own, so that a first call made while another
+      # function is being traced probes the same (a nested jit may not take options).
+      jax.jit(lambda x: x + 1, compiler_options={name: value}).trace(
+          jax.ShapeDtypeStruct((), jnp.float32)).lower().compile()
+    except Exception:  # pylint: disable=broad-except
+      continue
+    known[name] = value
+  return known or None
 
 
 class _Jit:
