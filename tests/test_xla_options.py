@@ -53,6 +53,21 @@ def test_lowering_keeps_the_cpu_options(monkeypatch):
     monkeypatch.undo()
     xla_options.compiler_options.cache_clear()
 
+def test_an_option_this_jaxlib_lacks_is_left_out_alone(monkeypatch):
+  """Each option is probed on its own: an unknown one does not cost the others."""
+  if jax.default_backend() != "cpu":
+    pytest.skip("the options are the CPU's")
+  known = dict(xla_options.CPU_OPTIONS)
+  monkeypatch.setitem(xla_options.CPU_OPTIONS, "xla_cpu_no_such_option_anywhere", "1")
+  xla_options.compiler_options.cache_clear()
+  try:
+    assert xla_options.compiler_options() == known
+  finally:
+    monkeypatch.undo()
+    xla_options.compiler_options.cache_clear()
+  assert known["xla_cpu_scheduler_type"] == "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
+
+
 def test_the_probe_gives_the_same_answer_under_a_trace():
   """A process whose first use of the options is inside another function's trace gets them
   too (a nested jit may not take compiler options, so the probe must not be one)."""
