@@ -79,7 +79,7 @@ def release_host_memory() -> bool:
 
   Nothing that is in use is touched: only pages the allocator holds free, which
   after an XLA compile are most of the compiler's peak (at 192×640 the
-  train step's process holds 1.7 instead of 2.8 GB after compiling).
+  train step's process holds 1.4 instead of 2.6 GiB after compiling).
 
   Returns:
     Whether the C library offered the call.

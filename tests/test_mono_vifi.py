@@ -503,3 +503,20 @@ def test_monocular_objective_is_the_real_target_term():
                                        call_stats(nets.pose_encoder, pose, x))
   _assert_trees(new_stats["encoder"], want_enc, STATS_TOL, "encoder statistics")
   _assert_trees(new_stats["pose_encoder"], want_pose, STATS_TOL, "pose statistics")
+
+
+def test_picking_calls_is_slicing_and_its_gradient_is_pads():
+  """``_take`` selects calls as the gather would, and neither it nor its gradient
+  gathers or scatters (a scatter's zero buffer of the whole stack was held through
+  the backward pass)."""
+  x = jnp.arange(5 * 2 * 3, dtype=jnp.float32).reshape(5, 2, 3)
+  for idx in (3, [1, 2, 3], [0, 4, 0, 2]):
+    np.testing.assert_array_equal(mono_vifi._take({"f": x}, idx)["f"], np.asarray(x)[np.asarray(idx)])
+  w = jnp.linspace(1.0, 2.0, 4 * 2 * 3).reshape(4, 2, 3)
+  f = lambda x: jnp.sum(mono_vifi._take(x, [0, 4, 0, 2]) * w)
+  want = np.zeros((5, 2, 3), np.float32)
+  for row, i in enumerate([0, 4, 0, 2]):
+    want[i] += np.asarray(w[row])
+  np.testing.assert_allclose(jax.grad(f)(x), want, rtol=1e-6)
+  prims = {e.primitive.name for e in jax.make_jaxpr(jax.grad(f))(x).jaxpr.eqns}
+  assert not prims & {"gather", "scatter-add", "scatter_add", "scatter"}, prims
