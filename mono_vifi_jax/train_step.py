@@ -200,9 +200,10 @@ def jit_train_step(mesh: Optional[jax.sharding.Mesh] = None, **kwargs):
   (``data_shards``, ``mono_vifi.map_calls``).
   """
   if mesh is None:
-    return xla_options.jit(functools.partial(train_step, **kwargs), donate_argnums=(0,))
+    return xla_options.jit(functools.partial(train_step, **kwargs), donate_argnums=(0,),
+                           training=True)
   kwargs.setdefault("data_shards", mesh.shape["data"])
   fn = functools.partial(train_step, **kwargs)
   replicated, sharded = training.replicated(mesh), training.batch_sharded(mesh)
-  return xla_options.jit(fn, in_shardings=(replicated, sharded),
+  return xla_options.jit(fn, training=True, in_shardings=(replicated, sharded),
                          out_shardings=(replicated, replicated), donate_argnums=(0,))

@@ -136,7 +136,7 @@ def jit_train_step(config, total_steps: int, mesh) -> Tuple[Callable, optax.Grad
     fn = lambda state, batch: train_step(state, batch, model=ifrnet.IFRNet(size), tx=tx,
                                          schedule=schedule, clip_norm=clip_norm)
     replicated, sharded = training.replicated(mesh), training.batch_sharded(mesh)
-    step = xla_options.jit(fn, in_shardings=(replicated, sharded),
+    step = xla_options.jit(fn, training=True, in_shardings=(replicated, sharded),
                            out_shardings=(replicated, replicated), donate_argnums=(0,))
     return step, tx, schedule
 

@@ -9,11 +9,13 @@ set to empty (no YNNPACK fusions) when the backend is the CPU and this jaxlib
 knows the option; GPU and TPU compiles are unchanged. The option changes which
 kernels run, not what is computed (results agree to float32 rounding).
 
-It also sets ``xla_cpu_scheduler_type`` to ``CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED``:
-XLA's default CPU schedule orders the train step for concurrency and holds
-more intermediate buffers at once (the ResNet18 step at 192×640, batch 2: 5.20
-instead of 4.23 GB of them, at the same speed; docs/performance.md). Each
-option is probed on its own and left out where this jaxlib does not know it.
+The train steps (``jit(..., training=True)``) also get ``xla_cpu_scheduler_type``
+= ``CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED``: XLA's default CPU schedule orders
+the program for concurrency and holds more intermediate buffers at once (the
+ResNet18 step at 192×640, batch 2: 5.20 instead of 4.23 GB of them, at the
+same speed), while single-frame inference is 7–17% slower with it
+(docs/performance.md). Each option is probed on its own and left out where
+this jaxlib does not know it.
 
 Set ``MONO_VIFI_XLA_DEFAULTS=0`` to compile with XLA's defaults instead.
 
@@ -37,8 +39,9 @@ from typing import Any, Callable, Dict, Optional
 import jax
 import jax.numpy as jnp
 
-CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "",
-               "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+# Added for the train steps (``jit(..., training=True)``).
+TRAINING_OPTIONS = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 CACHE_MIN_COMPILE_SECS = 2.0  # programs that compile faster are not written
 
 
@@ -92,12 +95,13 @@ def release_host_memory() -> bool:
 
 
 @functools.lru_cache(maxsize=None)
-def compiler_options() -> Optional[Dict[str, str]]:
-  """The options for the default backend (probed once per process), or None."""
+def compiler_options(training: bool = False) -> Optional[Dict[str, str]]:
+  """The options for the default backend (probed once per process), or None;
+  with ``training``, those of a train step."""
   if os.environ.get("MONO_VIFI_XLA_DEFAULTS", "1") == "0" or jax.default_backend() != "cpu":
     return None
   known = {}
-  for name, value in CPU_OPTIONS.items():
+  for name, value in {**CPU_OPTIONS, **(TRAINING_OPTIONS if training else {})}.items():
     try:  # an option this jaxlib does not know is an error at compile time
       # Lowered and compiled on its own, so that a first call made while another
       # function is being traced probes the same (a nested jit may not take options).
@@ -119,13 +123,15 @@ class _Jit:
   that call goes to a plain ``jax.jit`` of the same function, and the
   options are those of the outer program."""
 
-  def __init__(self, fun: Callable, kwargs: Dict[str, Any]):
+  def __init__(self, fun: Callable, kwargs: Dict[str, Any], training: bool = False):
     functools.update_wrapper(self, fun)
     self._fun, self._kwargs, self._jitted, self._plain = fun, kwargs, None, None
+    self._training = training
 
   def _get(self):
     if self._jitted is None:
-      self._jitted = jax.jit(self._fun, compiler_options=compiler_options(), **self._kwargs)
+      self._jitted = jax.jit(self._fun, compiler_options=compiler_options(self._training),
+                             **self._kwargs)
     return self._jitted
 
   def _nested(self):
@@ -142,7 +148,7 @@ class _Jit:
     return self._get().lower(*args, **kwargs)
 
   def __getattr__(self, name):  # the rest of the jitted function's API (trace, _cache_size, ...)
-    if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted", "_plain"):
+    if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted", "_plain", "_training"):
       raise AttributeError(name)
     return getattr(self._get(), name)
 
@@ -152,8 +158,9 @@ def _under_trace(args, kwargs) -> bool:
   return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs)))
 
 
-def jit(fun: Optional[Callable] = None, **kwargs):
-  """``jax.jit`` plus ``compiler_options()``; usable as ``@jit`` or ``@jit(static_argnames=...)``."""
+def jit(fun: Optional[Callable] = None, *, training: bool = False, **kwargs):
+  """``jax.jit`` plus ``compiler_options(training)``; usable as ``@jit`` or
+  ``@jit(static_argnames=...)``. ``training``: a train step (the memory-optimised schedule)."""
   if fun is None:
-    return functools.partial(jit, **kwargs)
-  return _Jit(fun, kwargs)
+    return functools.partial(jit, training=training, **kwargs)
+  return _Jit(fun, kwargs, training)

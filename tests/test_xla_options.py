@@ -58,14 +58,26 @@ def test_an_option_this_jaxlib_lacks_is_left_out_alone(monkeypatch):
   if jax.default_backend() != "cpu":
     pytest.skip("the options are the CPU's")
   known = dict(xla_options.CPU_OPTIONS)
+  training = {**known, **xla_options.TRAINING_OPTIONS}
   monkeypatch.setitem(xla_options.CPU_OPTIONS, "xla_cpu_no_such_option_anywhere", "1")
   xla_options.compiler_options.cache_clear()
   try:
     assert xla_options.compiler_options() == known
+    assert xla_options.compiler_options(training=True) == training
   finally:
     monkeypatch.undo()
     xla_options.compiler_options.cache_clear()
-  assert known["xla_cpu_scheduler_type"] == "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
+
+
+def test_train_steps_get_the_memory_optimised_schedule():
+  x = jnp.zeros(3)
+  lowered = xla_options.jit(lambda x: x + 1.0, training=True).lower(x)
+  if jax.default_backend() == "cpu":
+    assert _compiled_options(lowered) == {**xla_options.CPU_OPTIONS, **xla_options.TRAINING_OPTIONS}
+    assert _compiled_options(xla_options.jit(lambda x: x + 1.0).lower(x)) == xla_options.CPU_OPTIONS
+  np.testing.assert_allclose(lowered.compile()(x), 1.0)
+  step = xla_options.jit(static_argnames=("k",), training=True)(lambda x, k: x * k)
+  np.testing.assert_allclose(step(x + 1.0, k=3), 3.0)
 
 
 def test_the_probe_gives_the_same_answer_under_a_trace():
