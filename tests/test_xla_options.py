@@ -53,6 +53,7 @@ def test_lowering_keeps_the_cpu_options(monkeypatch):
     monkeypatch.undo()
     xla_options.compiler_options.cache_clear()
 
+
 def test_an_option_this_jaxlib_lacks_is_left_out_alone(monkeypatch):
   """Each option is probed on its own: an unknown one does not cost the others."""
   if jax.default_backend() != "cpu":
