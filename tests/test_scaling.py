@@ -47,9 +47,13 @@ def test_weak_scaling_over_two_host_devices(tmp_path):
   assert set(moved) == {"all-reduce"}, moved
   grads = points[1]["gradient_bytes"]
   assert grads > 10 ** 7 and grads <= moved["all-reduce"] <= 1.05 * grads, (moved, grads)
-  # Each device holds its own half of the activations: the one-device program's buffers.
+  # Each device holds its own half of the activations: the one-device program's buffers, plus
+  # what the gradients' all-reduce keeps live. XLA combines it into one all-reduce of every
+  # gradient, all alive at once, where the one-device program's memory-optimised schedule frees
+  # some as the optimizer consumes them (20.6 MB of the 123 MB of gradients at 32x64; gathered
+  # activations would add about the one-device program's whole temp, 184 MB; docs/scaling.md).
   temp = [p["program_bytes_per_device"]["temp"] for p in points]
-  assert temp[1] <= 1.1 * temp[0], temp
+  assert temp[1] <= temp[0] + 0.25 * grads, (temp, grads)
   assert os.path.getsize(tmp_path / "scaling.png") > 0
 
 
