@@ -103,10 +103,7 @@ def compile_step(config, devices=None, batch_size=None):
   sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
   batch = jax.device_put(
       fake.random_batch(config.data.height, config.data.width, batch_size), sharded)
-  t0 = time.time()
-  compiled = step.lower(state, batch).compile()
-  seconds = time.time() - t0
-  xla_options.release_host_memory()  # as the trainer does after each compile
+  compiled, seconds = xla_options.compile_and_release(step, state, batch)
   return compiled, state, batch, seconds
 
 
@@ -168,7 +165,7 @@ def compile_inference(config, mode: str, batch_size: int = 1, vfi_size: str = "s
   # pylint: disable=import-outside-toplevel
   import jax
   import numpy as np
-  from mono_vifi_jax import mono_vifi
+  from mono_vifi_jax import mono_vifi, xla_options
   from mono_vifi_jax.evaluation import predictor
   if mode not in INFERENCE_MODES:
     raise ValueError(f"mode must be one of {INFERENCE_MODES}, got {mode!r}")
@@ -184,9 +181,8 @@ def compile_inference(config, mode: str, batch_size: int = 1, vfi_size: str = "s
   if mode == "stream":
     return _compile_streaming(nets, variables, frames[:1, 1])
   kwargs = dict(nets=nets, single=mode == "single", multi=mode == "multi")
-  t0 = time.time()
-  compiled = predictor.forward.lower(variables, frames, **kwargs).compile()
-  compile_s = time.time() - t0
+  compiled, compile_s = xla_options.compile_and_release(predictor.forward, variables, frames,
+                                                         **kwargs)
   frames = jax.device_put(frames)
 
   def run():
@@ -199,15 +195,16 @@ def _compile_streaming(nets, variables, frame):
   """``compile_inference``'s ``stream`` mode: one new frame's encode and decode."""
   # pylint: disable=import-outside-toplevel
   import jax
+  from mono_vifi_jax import xla_options
   from mono_vifi_jax.evaluation import streaming
-  t0 = time.time()
-  enc = streaming.encode.lower(variables, frame, nets=nets, name="encoder").compile()
+  enc, enc_s = xla_options.compile_and_release(streaming.encode, variables, frame, nets=nets,
+                                               name="encoder")
   feats = jax.eval_shape(lambda v, x: streaming.encode(v, x, nets=nets, name="encoder"),
                          variables, frame)
   kwargs = dict(nets=nets, single=False, multi=True, post_process=False)
-  dec = streaming.decode.lower(variables, frame, frame, feats, feats, feats, feats,
-                               **kwargs).compile()
-  compile_s = time.time() - t0
+  dec, dec_s = xla_options.compile_and_release(streaming.decode, variables, frame, frame, feats,
+                                               feats, feats, feats, **kwargs)
+  compile_s = enc_s + dec_s
   frame = jax.device_put(frame)
   cached = {"feats": enc(variables, frame)}
 

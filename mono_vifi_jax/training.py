@@ -28,7 +28,6 @@ completed updates: after the update of step index ``s`` (0-based), ``done = s + 
 
 import collections
 import dataclasses
-import time
 from typing import (Any, Callable, Deque, Dict, Hashable, Iterator, Mapping, Optional, Sequence,
                     Tuple)
 
@@ -309,10 +308,9 @@ def train_loop(state: PyTree, batches: Iterator[Mapping[str, Array]], *,
       state = before_step(step, state)
     name, fn = step_for(step)
     if fn not in compiled:
-      t_compile = time.time()
-      compiled[fn] = fn.lower(state, batch).compile()
-      xla_options.release_host_memory()  # the compiler's freed heap, before the step's buffers
-      writer.print(f"compiled the {name} train step in {time.time() - t_compile:.1f} s")
+      # The compiler's freed heap is released before the step's buffers are allocated.
+      compiled[fn], seconds = xla_options.compile_and_release(fn, state, batch)
+      writer.print(f"compiled the {name} train step in {seconds:.1f} s")
       host_barrier(f"train_step_compiled_{len(compiled)}")
     with jax.transfer_guard("disallow"):
       state, metrics = compiled[fn](state, batch)

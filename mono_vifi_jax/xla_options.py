@@ -27,14 +27,16 @@ loads it instead of compiling it.
 operating system. XLA's CPU compiler peaks at gigabytes for the train step;
 glibc keeps what it frees, and the step's own buffers are then allocated on
 top of it, so the process's peak RSS is the compiler's leftovers plus the
-running step. The trainer and the benchmarks call it after each compile.
+running step. The trainer and the benchmarks compile through
+``compile_and_release``, which calls it after each compile.
 """
 
 import ctypes
 import ctypes.util
 import functools
 import os
-from typing import Any, Callable, Dict, Optional
+import time
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -92,6 +94,24 @@ def release_host_memory() -> bool:
     return False
   libc.malloc_trim(0)
   return True
+
+
+def compile_and_release(fn: Callable, *args, **kwargs) -> Tuple[Any, float]:
+  """``fn.lower(*args, **kwargs).compile()``, then ``release_host_memory()``.
+
+  What every ahead-of-time compile in the project goes through (the trainer,
+  the benchmarks), so that the compiler's freed heap is not kept under the
+  program's buffers.
+
+  Returns:
+    ``(compiled, seconds)``: the compiled program and the wall time of
+    lowering and compiling it (the release not included).
+  """
+  t0 = time.time()
+  compiled = fn.lower(*args, **kwargs).compile()
+  seconds = time.time() - t0
+  release_host_memory()
+  return compiled, seconds
 
 
 @functools.lru_cache(maxsize=None)

@@ -146,3 +146,14 @@ def test_release_host_memory_returns_the_freed_heap():
   after = _rss_bytes()
   libc.free(keep)
   assert before - after > 100 * 2 ** 20, (before, after)
+
+
+def test_compile_and_release_compiles_ahead_of_time_then_releases(monkeypatch):
+  calls = []
+  monkeypatch.setattr(xla_options, "release_host_memory", lambda: calls.append(1) or True)
+  f = xla_options.jit(lambda x, *, scale: x * scale, static_argnames="scale")
+  x = jnp.arange(3.0)
+  compiled, seconds = xla_options.compile_and_release(f, x, scale=2.0)
+  assert calls == [1] and seconds > 0
+  np.testing.assert_array_equal(compiled(x), [0.0, 2.0, 4.0])
+  assert compiled.as_text() == f.lower(x, scale=2.0).compile().as_text()
