@@ -55,6 +55,8 @@ FIELD_HELP = {
     "teacher.pretrain_steps": "steps of that pre-training (0: configs/vfi.py:synthetic's)",
     "teacher.pretrain_exact_midframes": "not official: that pre-training on the built-in world's "
                                         "exact (t, t+1/2, t+1) instead of the store's triplets",
+    "teacher.pretrain_flow_weight": "not official: with teacher.pretrain_exact_midframes, the weight "
+                                    "of the world's exact flows supervising the teacher's (0: off)",
     "teacher.eval_size": "the teacher used at evaluation (IFRNet small officially)",
     "teacher.eval_weights": "its pretrained directory (empty: the training teacher, if the size "
                             "fits)",
@@ -144,6 +146,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.teacher.pretrain = False
   c.teacher.pretrain_steps = 0
   c.teacher.pretrain_exact_midframes = False
+  c.teacher.pretrain_flow_weight = 0.0
   c.teacher.eval_size = "small"
   c.teacher.eval_weights = ""
 

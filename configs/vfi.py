@@ -77,6 +77,11 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c.optim.weight_decay = 1e-2
   c.optim.clip_norm = 5.0
 
+  # Loss: the official IFRNet loss of Mono-ViFI (vfi_losses.vfi_loss), plus, not official,
+  # the synthetic world's exact flows supervising IFRNet's (needs data.exact_midframes).
+  c.loss = ml_collections.ConfigDict()
+  c.loss.flow_weight = 0.0
+
   # Logging and checkpoints.
   c.log_every = 400
   c.checkpoint_every = 400

@@ -64,6 +64,7 @@ def teacher_config(config: ml_collections.ConfigDict, workdir: str,
     if config.teacher.pretrain_steps > 0:
       vfi_config.optim.total_steps = config.teacher.pretrain_steps
     vfi_config.data.exact_midframes = config.teacher.pretrain_exact_midframes
+    vfi_config.loss.flow_weight = config.teacher.pretrain_flow_weight
     if config.data.name == "synthetic":
       vfi_config.data.name = "synthetic"
       vfi_config.data.synthetic_config = config.data.synthetic_config

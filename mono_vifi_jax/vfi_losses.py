@@ -13,7 +13,7 @@ removes them from the loss, and the masked distance is averaged over **all**
 pixels (masked ones count as zeros), as the reference does.
 """
 
-from typing import Any, Dict, Mapping, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -114,19 +114,35 @@ def geometry_loss(ft_pred: Array, ft_gt: Array, patch: int = GEOMETRY_PATCH) -> 
   return _census_distance(code_pred, code_gt, patch // 2)
 
 
-def vfi_loss(outputs: Mapping[str, Any], imgt: Array) -> Tuple[Array, Dict[str, Array]]:
+def flow_loss(flow: Array, flow_gt: Array) -> Array:
+  """The mean end-point error, Charbonnier-smoothed: ``mean(sqrt(|flow − flow_gt|² + eps))``
+  over pixels, for ``[..., H, W, 2]`` flows in pixels (not official: Mono-ViFI trains
+  IFRNet without flow supervision)."""
+  d = (flow - flow_gt).astype(jnp.float32)
+  return jnp.mean(jnp.sqrt(jnp.sum(d * d, axis=-1) + CHARBONNIER_EPS))
+
+
+def vfi_loss(outputs: Mapping[str, Any], imgt: Array, flows: Optional[Tuple[Array, Array]] = None,
+             flow_weight: float = 0.0) -> Tuple[Array, Dict[str, Array]]:
   """The Mono-ViFI IFRNet training loss.
 
   Args:
     outputs: ``IFRNet(...)(img0, img1, embt, imgt)``: needs ``merge``
       ``[B, H, W, 3]`` (mean-shifted, unclamped), ``mean`` ``[B, 1, 1, 1]``,
       ``ft_1..ft_3`` and ``imgt_feats`` (encoder features ``(f1, f2, f3)`` of
-      the shifted, resized ``imgt``; ``ft_k`` pairs with ``f_k``).
+      the shifted, resized ``imgt``; ``ft_k`` pairs with ``f_k``); with
+      ``flows``, also ``flow0`` and ``flow1``.
     imgt: ``[B, H, W, 3]`` the true intermediate frame in [0, 1].
+    flows: not official: the exact flows ``(flow0, flow1)`` ``[B, H, W, 2]`` from
+      the middle frame to ``img0`` and ``img1`` (the synthetic world's), which
+      supervise IFRNet's flows with ``flow_weight`` · ``flow_loss`` of each.
+    flow_weight: that weight; 0 (the official loss) leaves ``flows`` unused.
 
   Returns:
     ``(loss, terms)``; terms: ``charbonnier``, ``ternary``, ``geometry``
-    (the weighted sum, 0.01 · Σ_k), ``geometry_k`` (unweighted, per level) and
+    (the weighted sum, 0.01 · Σ_k), ``geometry_k`` (unweighted, per level),
+    with flow supervision ``flow_epe`` (the mean of the two ``flow_loss``es,
+    unweighted) and ``flow`` (weighted, ``flow_weight`` · 2 · ``flow_epe``), and
     ``loss``.
   """
   merge = outputs["merge"]
@@ -141,5 +157,12 @@ def vfi_loss(outputs: Mapping[str, Any], imgt: Array) -> Tuple[Array, Dict[str, 
     geo = geo + terms[f"geometry_{k}"]
   terms["geometry"] = GEOMETRY_WEIGHT * geo
   loss = terms["charbonnier"] + terms["ternary"] + terms["geometry"]
+  if flow_weight:
+    if flows is None:
+      raise ValueError("flow_weight > 0 needs the exact flows (flows=(flow0, flow1))")
+    epe = [flow_loss(outputs[k], gt) for k, gt in zip(("flow0", "flow1"), flows)]
+    terms["flow_epe"] = 0.5 * (epe[0] + epe[1])
+    terms["flow"] = flow_weight * (epe[0] + epe[1])
+    loss = loss + terms["flow"]
   terms["loss"] = loss
   return loss, terms

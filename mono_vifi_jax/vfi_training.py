@@ -91,8 +91,11 @@ def create_train_state(params: Any, tx: optax.GradientTransformation, seed: int)
 
 def train_step(state: VFITrainState, batch: Mapping[str, Array], *, model: ifrnet.IFRNet,
                tx: optax.GradientTransformation, schedule: Callable[[Array], Array],
-               clip_norm: float = 5.0) -> Tuple[VFITrainState, Dict[str, Array]]:
-  """One optimiser step on ``batch`` (``img0``, ``imgt``, ``img1``: ``[B, h, w, 3]`` in [0, 1]).
+               clip_norm: float = 5.0, flow_weight: float = 0.0
+               ) -> Tuple[VFITrainState, Dict[str, Array]]:
+  """One optimiser step on ``batch`` (``img0``, ``imgt``, ``img1``: ``[B, h, w, 3]`` in [0, 1];
+  with ``flow_weight``, not official, also the exact ``flow0``, ``flow1``: ``[B, h, w, 2]``,
+  which supervise IFRNet's flows, ``vfi_losses.vfi_loss``).
 
   Pure; bind the keyword arguments and jit it (``jit_train_step``).
 
@@ -105,7 +108,8 @@ def train_step(state: VFITrainState, batch: Mapping[str, Array], *, model: ifrne
 
   def loss_fn(params):
     out = model.apply({"params": params}, batch["img0"], batch["img1"], embt, batch["imgt"])
-    return vfi_losses.vfi_loss(out, batch["imgt"])
+    flows = (batch["flow0"], batch["flow1"]) if flow_weight else None
+    return vfi_losses.vfi_loss(out, batch["imgt"], flows, flow_weight)
 
   (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
   grads, grad_norm = training.clip_grad_norm(grads, clip_norm)
@@ -119,7 +123,8 @@ def train_step(state: VFITrainState, batch: Mapping[str, Array], *, model: ifrne
 
 def jit_train_step(config, total_steps: int, mesh) -> Tuple[Callable, optax.GradientTransformation,
                                                              Callable[[Array], Array]]:
-  """``(jitted step, tx, schedule)`` of ``config`` (``model.size``, ``optim.*``) on ``mesh``.
+  """``(jitted step, tx, schedule)`` of ``config`` (``model.size``, ``optim.*``,
+  ``loss.flow_weight``) on ``mesh``.
 
   The state is replicated and donated, the batch sharded on ``data``. One per
   configuration and process (``training.cached``), so that repeated runs (tests,
@@ -127,6 +132,7 @@ def jit_train_step(config, total_steps: int, mesh) -> Tuple[Callable, optax.Grad
   """
   o = config.optim
   size, total_steps, clip_norm = str(config.model.size), int(total_steps), float(o.clip_norm)
+  flow_weight = float(config.loss.flow_weight)
   lr, eta_min, b1, b2, eps, wd = (float(v) for v in (o.lr, o.eta_min, o.b1, o.b2, o.eps,
                                                      o.weight_decay))
 
@@ -134,13 +140,15 @@ def jit_train_step(config, total_steps: int, mesh) -> Tuple[Callable, optax.Grad
     schedule = cosine_schedule(lr, eta_min, total_steps)
     tx = training.adamw(schedule, b1=b1, b2=b2, eps=eps, weight_decay=wd)
     fn = lambda state, batch: train_step(state, batch, model=ifrnet.IFRNet(size), tx=tx,
-                                         schedule=schedule, clip_norm=clip_norm)
+                                         schedule=schedule, clip_norm=clip_norm,
+                                         flow_weight=flow_weight)
     replicated, sharded = training.replicated(mesh), training.batch_sharded(mesh)
     step = xla_options.jit(fn, training=True, in_shardings=(replicated, sharded),
                            out_shardings=(replicated, replicated), donate_argnums=(0,))
     return step, tx, schedule
 
-  key = ("vfi_train_step", size, lr, eta_min, total_steps, b1, b2, eps, wd, clip_norm, mesh)
+  key = ("vfi_train_step", size, lr, eta_min, total_steps, b1, b2, eps, wd, clip_norm,
+         flow_weight, mesh)
   return training.cached(key, build)
 
 
@@ -363,14 +371,18 @@ def training_reader(config, train_split: frame_store.FrameSplit):
   ``config.data.exact_midframes`` (the built-in world only; not official) the
   exact (t, t + ½, t + 1) of the same train worlds, the 1-frame gap at which
   Mono-ViFI asks the teacher for its virtual frames, rendered at the store's size
-  and resized as its frames are."""
+  and resized as its frames are; with ``config.loss.flow_weight`` (not official)
+  with their exact flows, which supervise IFRNet's."""
+  if config.loss.flow_weight and not config.data.exact_midframes:
+    raise ValueError(f"config.loss.flow_weight={config.loss.flow_weight} needs exact flows: "
+                     "set config.data.exact_midframes=True (the built-in synthetic world)")
   if not config.data.exact_midframes:
     return triplets.TripletReader(train_split, config.data.height, config.data.width,
                                   cache=config.data.cache_frames)
   if config.data.name != "synthetic":
     raise ValueError(f"config.data.exact_midframes needs the built-in synthetic world, not "
                      f"data.name={config.data.name!r}: a video holds no frame between two frames")
-  return _exact_midframes(config, "train", cache=True)
+  return _exact_midframes(config, "train", cache=True, flows=bool(config.loss.flow_weight))
 
 
 def eval_reader(config, eval_split: frame_store.FrameSplit):
@@ -382,14 +394,15 @@ def eval_reader(config, eval_split: frame_store.FrameSplit):
   return _exact_midframes(config, config.data.eval_split)
 
 
-def _exact_midframes(config, split: str, cache: bool = False) -> triplets.SyntheticMidframes:
+def _exact_midframes(config, split: str, cache: bool = False,
+                     flows: bool = False) -> triplets.SyntheticMidframes:
   """The exact 1-frame-gap triplets of the worlds of ``split`` of the configured store."""
   from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
   world = synthetic_tfds.world_config(config.data.synthetic_config, config.data.synthetic_family)
   return triplets.SyntheticMidframes(
       world.seeds(split), world.frames_per_sequence - 1, 1.0, config.data.height,
       config.data.width, render_size=(world.height, world.width), family=world.family,
-      cache=cache)
+      cache=cache, flows=flows)
 
 
 def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
@@ -456,7 +469,7 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
                + (f" (resumed from {latest})" if latest is not None else ""))
   try:
     batches = training.on_devices(data.iterate(start, end), training.batch_sharded(mesh),
-                                  keys=triplets.KEYS)
+                                  keys=data.keys)
     state, _ = training.train_loop(
         state, batches, step_for=lambda _: (f"IFRNet-{config.model.size}", step_fn),
         start=start, end=end, total_steps=total_steps, writer=writer, checkpointer=ckpt,

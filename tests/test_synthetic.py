@@ -205,3 +205,45 @@ def test_tfds_builder_generates_and_reads_back(tmp_path, capsys):
       np.testing.assert_array_equal(example[key], direct[key], err_msg=key)
     assert example["num_frames"] == cfg.frames_per_sequence
   assert "tensorflow" not in sys.modules
+
+
+@pytest.mark.parametrize("family,seed,t,t_to", [("city", 0, 3.5, 3.0), ("city", 0, 3.5, 4.0),
+                                                ("highway", 2, 6.0, 7.0), ("van", 1, 0.5, 0.0)])
+def test_render_flow_is_the_reprojection_of_every_pixel(family, seed, t, t_to):
+  """Each pixel's point, moved with its box and projected into frame t_to; the backdrop by the
+  rotation alone; and the flow explains the frame at t_to."""
+  scene = synthetic.make_scene(seed, synthetic.FAMILIES[family])
+  f0 = synthetic.render_frame(scene, t, WARP_H, WARP_W)
+  f1 = synthetic.render_frame(scene, t_to, WARP_H, WARP_W)
+  flow = synthetic.render_flow(scene, t, t_to, WARP_H, WARP_W)
+  assert flow.shape == (WARP_H, WARP_W, 2) and flow.dtype == np.float32
+  world0 = _to_world(f0, _backproject(f0))
+  ids = f0["object_id"]
+  on_box = ids >= 0
+  world0[on_box] += (t_to - t) * scene.box_velocity[ids[on_box]]
+  x, y, _ = _project(f1, world0)
+  v, u = np.mgrid[0:WARP_H, 0:WARP_W]
+  solid = ~f0["backdrop"]
+  np.testing.assert_allclose(flow[..., 0][solid], (x - u)[solid], atol=2e-3)
+  np.testing.assert_allclose(flow[..., 1][solid], (y - v)[solid], atol=2e-3)
+  # The backdrop is at infinity: its directions turn with the camera.
+  rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(f0["K"].astype(np.float64)).T
+  dirs = rays @ f0["pose"][:3, :3].astype(np.float64).T
+  xb, yb, _ = _project(f1, f1["pose"][:3, 3].astype(np.float64) + dirs)
+  sky = f0["backdrop"]
+  np.testing.assert_allclose(flow[..., 0][sky], (xb - u)[sky], atol=2e-3)
+  np.testing.assert_allclose(flow[..., 1][sky], (yb - v)[sky], atol=2e-3)
+  # Warped by its flow, frame t_to becomes frame t wherever the point is seen in both.
+  i0, i1 = f0["image"] / 255.0, f1["image"] / 255.0
+  xs, ys = u + flow[..., 0], v + flow[..., 1]
+  inside = (xs >= 0) & (xs <= WARP_W - 1) & (ys >= 0) & (ys <= WARP_H - 1)
+  warp = np.abs(_bilinear(i1, xs, ys) - i0).mean(-1)[inside]
+  ident = np.abs(i1 - i0).mean(-1)[inside]
+  assert warp.mean() < 0.4 * ident.mean(), (warp.mean(), ident.mean())
+
+
+def test_render_flow_to_the_same_time_is_zero_and_checks_times():
+  scene = synthetic.make_scene(0)
+  np.testing.assert_allclose(synthetic.render_flow(scene, 2.5, 2.5, H, W), 0.0, atol=1e-4)
+  with pytest.raises(ValueError, match="t_to=-1 is outside"):
+    synthetic.render_flow(scene, 0, -1, H, W)

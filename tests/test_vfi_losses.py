@@ -148,3 +148,27 @@ def test_vfi_loss_matches_torch(rng):
   assert abs(float(parts) - float(loss)) < 1e-6
   geo_sum = sum(float(terms[f"geometry_{k}"]) for k in (1, 2, 3))
   assert float(terms["geometry"]) == pytest.approx(0.01 * geo_sum, rel=1e-5)
+  assert "flow" not in terms  # the official loss has no flow term
+
+
+def test_flow_supervision_by_hand(rng):
+  """Not official: the end-point error to exact flows, added with its weight."""
+  zero = jnp.zeros((1, 2, 3, 2))
+  np.testing.assert_allclose(vfi_losses.flow_loss(zero, zero), np.sqrt(1e-6), rtol=1e-6)
+  off = zero.at[0, 0, 0].set(jnp.array([3.0, 4.0]))  # one pixel of six off by 5 px
+  np.testing.assert_allclose(vfi_losses.flow_loss(off, zero), (5.0 + 5 * 1e-3) / 6, rtol=1e-5)
+  b, h, w = 2, 16, 32
+  outputs = {"merge": jnp.zeros((b, h, w, 3)), "mean": jnp.zeros((b, 1, 1, 1)),
+             "imgt_feats": tuple(jnp.zeros((b, h // 2 ** k, w // 2 ** k, 4)) for k in (1, 2, 3)),
+             "flow0": jnp.asarray(rng.normal(size=(b, h, w, 2)), jnp.float32),
+             "flow1": jnp.asarray(rng.normal(size=(b, h, w, 2)), jnp.float32)}
+  outputs.update({f"ft_{k}": outputs["imgt_feats"][k - 1] for k in (1, 2, 3)})
+  imgt = jnp.zeros((b, h, w, 3))
+  gt = (jnp.zeros((b, h, w, 2)), outputs["flow1"] + 1.0)
+  base, _ = vfi_losses.vfi_loss(outputs, imgt)
+  loss, terms = vfi_losses.vfi_loss(outputs, imgt, gt, flow_weight=0.1)
+  epe0 = vfi_losses.flow_loss(outputs["flow0"], gt[0])
+  np.testing.assert_allclose(terms["flow_epe"], 0.5 * (epe0 + np.sqrt(2 + 1e-6)), rtol=1e-5)
+  np.testing.assert_allclose(loss - base, 0.1 * 2 * terms["flow_epe"], rtol=1e-5)
+  with pytest.raises(ValueError, match="needs the exact flows"):
+    vfi_losses.vfi_loss(outputs, imgt, None, flow_weight=0.1)

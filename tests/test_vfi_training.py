@@ -350,6 +350,52 @@ def test_exact_midframes_train_the_teacher_at_the_one_frame_gap(tmp_path):
     vt.training_reader(c, None)
 
 
+def _backward_warp(img, flow):
+  """``img`` [H, W, C] sampled at ``(j + flow_x, i + flow_y)`` (bilinear, border clamp)."""
+  h, w = img.shape[:2]
+  v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+  return cv2.remap(img, u + flow[..., 0], v + flow[..., 1], cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REPLICATE)
+
+
+def test_exact_flows_follow_their_frames_through_every_augmentation():
+  """Not official (config.loss.flow_weight): the middle frame's exact flows to its neighbours,
+  resized and scaled with the frames, and flipped, cropped and time-reversed with them."""
+  seed = synthetic_tfds.TEST_SEED_OFFSET
+  reader = triplets.SyntheticMidframes([seed], 3, 1, 48, 160, render_size=(96, 320), flows=True)
+  flows = reader.flows(2)  # frames 2, 2.5, 3
+  assert flows.shape == (2, 48, 160, 2) and flows.dtype == np.float32
+  scene = synthetic.make_scene(seed)
+  want = cv2.resize(synthetic.render_flow(scene, 2.5, 3.0, 96, 320), (160, 48),
+                    interpolation=cv2.INTER_LINEAR) * np.array([0.5, 0.5], np.float32)
+  np.testing.assert_allclose(flows[1], want, rtol=1e-6, atol=1e-6)
+  frames = triplets.to_float(reader.triplet(2))
+  crop = (40, 144)
+  for bits in range(8):
+    aug = triplets.Augmentation(y0=3, x0=7, swap_rgb=bool(bits % 2), vflip=bool(bits & 1),
+                                hflip=bool(bits & 2), reverse_time=bool(bits & 4))
+    f = triplets.apply_augmentation(frames, aug, crop)
+    fl = triplets.apply_flow_augmentation(flows, aug, crop)
+    for k, other in ((0, 0), (1, 2)):  # flow0: middle -> first frame, flow1: -> last
+      warp = np.abs(_backward_warp(f[other], fl[k]) - f[1]).mean()
+      ident = np.abs(f[other] - f[1]).mean()
+      assert warp < 0.6 * ident, (aug, k, warp, ident)
+  data = triplets.VFIInput(reader, crop=crop, global_batch_size=2, seed=0)
+  assert data.keys == triplets.KEYS + triplets.FLOW_KEYS
+  batch = data.batch(0)
+  assert batch["flow0"].shape == batch["flow1"].shape == (2, 40, 144, 2)
+  with pytest.raises(ValueError, match="made without flows"):
+    triplets.SyntheticMidframes([seed], 3, 1, 48, 160).flows(0)
+  c = load_config("synthetic")
+  c.data.synthetic_config = "tiny"
+  c.loss.flow_weight = 0.01
+  with pytest.raises(ValueError, match="flow_weight=0.01 needs exact flows"):
+    vt.training_reader(c, None)
+  c.data.exact_midframes = True
+  assert vt.training_reader(c, None).has_flows
+  assert not vt.eval_reader(c, None).has_flows  # the teacher is scored on frames only
+
+
 @pytest.mark.parametrize("variant, size, hw, crop, dataset", [
     ("L_KITTI", "large", (192, 640), (160, 576), "kitti"),
     ("S_KITTI", "small", (192, 640), (160, 576), "kitti"),

@@ -1125,6 +1125,53 @@ def render_frame(scene: Scene, t: float, height: int, width: int) -> Dict[str, n
   }
 
 
+def render_flow(scene: Scene, t: float, t_to: float, height: int, width: int) -> np.ndarray:
+  """The exact optical flow from the frame at ``t`` to the frame at ``t_to``.
+
+  Each pixel's surface point at time ``t`` is moved with its box (moving cars;
+  the ground and everything else is static) to time ``t_to`` and projected
+  into that frame's camera; the backdrop, a scene at infinity, moves with the
+  camera's rotation only. Where the point is hidden at ``t_to`` the flow still
+  points to where it would be seen (no occlusion test), as a ground-truth flow.
+
+  Args:
+    scene: from ``make_scene``.
+    t, t_to: times in frames (fractional allowed), both in ``[0, max_frames]``.
+    height, width: image size in pixels.
+
+  Returns:
+    ``[H, W, 2]`` float32 flow in pixels, channel 0 horizontal (x), 1 vertical
+    (y): pixel (row i, column j) of frame ``t`` is seen at ``(j + flow[i, j, 0],
+    i + flow[i, j, 1])`` in frame ``t_to`` (pixel centres at integers, as
+    ``render_frame`` and ``mono_vifi_jax.warp``). The backward flows of IFRNet
+    (``flow0``: from the middle frame to frame 0) are ``render_flow(scene,
+    t_mid, t_0, ...)``.
+  """
+  for name, value in (("t", t), ("t_to", t_to)):
+    if not 0 <= value <= scene.config.max_frames:
+      raise ValueError(f"{name}={value} is outside [0, {scene.config.max_frames}] "
+                       "(SceneConfig.max_frames)")
+  k, _ = intrinsics(height, width, scene.config.focal_norm)
+  f, cx, cy = float(k[0, 0]), float(k[0, 2]), float(k[1, 2])
+  pose = camera_pose(scene, t)
+  lo = scene.box_min + t * scene.box_velocity
+  hi = scene.box_max + t * scene.box_velocity
+  depth, ids, _, rays = _cast(lo, hi, pose[:3, :3], pose[:3, 3], k, height, width)
+  point = pose[:3, 3] + depth[..., None] * rays  # rays have camera z = 1: depth is the distance
+  on_box = ids >= 0
+  velocity = np.where(on_box[..., None], scene.box_velocity[np.where(on_box, ids, 0)], 0.0)
+  point = point + (float(t_to) - float(t)) * velocity
+  pose_to = camera_pose(scene, t_to)
+  cam = (point - pose_to[:3, 3]) @ pose_to[:3, :3]  # R^T (X - c), row vectors
+  backdrop = ids == BACKDROP_ID
+  cam = np.where(backdrop[..., None], rays @ pose_to[:3, :3], cam)  # a direction: rotation only
+  z = np.maximum(cam[..., 2], NEAR_DEPTH)
+  u = f * cam[..., 0] / z + cx
+  v = f * cam[..., 1] / z + cy
+  flow = np.stack([u - np.arange(width)[None, :], v - np.arange(height)[:, None]], -1)
+  return flow.astype(np.float32)
+
+
 def render_sequence(seed: int, num_frames: int, height: int, width: int,
                     config: Optional[SceneConfig] = None, start: int = 0) -> Dict[str, np.ndarray]:
   """Renders frames ``start .. start + num_frames - 1`` of world ``seed``.

@@ -16,7 +16,10 @@ function of ``(seed, step)`` (as the depth trainer's ``batching.TrainPipeline``)
 and restoring a checkpoint resumes the run exactly.
 
 Batches are ``{"img0", "imgt", "img1"}: float32 [B, h, w, 3]`` in [0, 1] and
-``"index"`` (int32 ``[B]`` triplet indices, host bookkeeping).
+``"index"`` (int32 ``[B]`` triplet indices, host bookkeeping). A reader with exact
+flows (``SyntheticMidframes(flows=True)``; not official) adds ``"flow0"`` and
+``"flow1"``: float32 ``[B, h, w, 2]``, the middle frame's flows to ``img0`` and to
+``img1`` in pixels, (x, y), augmented with their frames (``apply_flow_augmentation``).
 """
 
 import collections
@@ -33,6 +36,7 @@ from mono_vifi_jax.data import frame_store, synthetic
 
 Batch = Dict[str, np.ndarray]
 KEYS = ("img0", "imgt", "img1")  # what the train step reads
+FLOW_KEYS = ("flow0", "flow1")  # and, from a reader with exact flows, these
 
 
 class TripletReader:
@@ -84,6 +88,8 @@ class SyntheticMidframes:
   resizes a store's frames (the teacher's training on exact middle frames,
   ``config.data.exact_midframes``, sees the store's image statistics). Stands
   in for a ``TripletReader`` in ``vfi_training.evaluate_psnr`` and ``VFIInput``.
+  With ``flows``, it also gives each sample's exact flows (``flows(t)``), which
+  ``VFIInput`` batches as ``flow0`` and ``flow1``.
 
   Args:
     seeds: world seeds (``synthetic_tfds.TEST_SEED_OFFSET + i``: the test worlds).
@@ -96,14 +102,17 @@ class SyntheticMidframes:
       ``t + gap`` of one sample is the first of the next). Training reads each
       sample once per epoch, so after the first epoch nothing is rendered. At
       64×192 the demo's 20 train worlds hold about 2,000 distinct frames (72 MB).
+    flows: also render the middle frame's exact flows to its two neighbours
+      (``synthetic.render_flow``), resized and scaled with the frames.
   """
 
   def __init__(self, seeds: Sequence[int], frames: int, gap: float, height: int, width: int,
                render_size: Optional[Tuple[int, int]] = None, family: str = "city",
-               cache: bool = False):
+               cache: bool = False, flows: bool = False):
     if gap <= 0:
       raise ValueError(f"gap must be positive, got {gap}")
     self._cache = {} if cache else None
+    self.has_flows = bool(flows)
     self.gap, self.height, self.width = float(gap), int(height), int(width)
     self.render_size = (self.height, self.width) if render_size is None else tuple(render_size)
     world = synthetic.family(family)
@@ -119,6 +128,32 @@ class SyntheticMidframes:
     """uint8 ``[3, H, W, 3]``: frames (t, t + gap/2, t + gap) of sample ``t``'s world."""
     scene_index, start = self._starts[int(t)]
     return np.stack([self._frame(scene_index, start + k * self.gap / 2) for k in range(3)])
+
+  def flows(self, t: int) -> np.ndarray:
+    """float32 ``[2, H, W, 2]``: sample ``t``'s exact flows from its middle frame to its
+    first and to its last frame (IFRNet's ``flow0`` and ``flow1``), in pixels of
+    ``height × width``, (x, y). Rendered at ``render_size`` and resized as the frames
+    (``cv2.INTER_LINEAR``), each component scaled by the resize along its axis."""
+    if not self.has_flows:
+      raise ValueError(f"{self.split.name}: made without flows (SyntheticMidframes(flows=True))")
+    scene_index, start = self._starts[int(t)]
+    key = (scene_index, start, "flows")
+    if self._cache is not None and key in self._cache:
+      return self._cache[key]
+    mid = start + self.gap / 2
+    rh, rw = self.render_size
+    out = []
+    for other in (start, start + self.gap):
+      flow = synthetic.render_flow(self._scenes[scene_index], mid, other, rh, rw)
+      if (rh, rw) != (self.height, self.width):
+        flow = cv2.resize(flow, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+        flow = flow * np.array([self.width / rw, self.height / rh], np.float32)
+      out.append(flow)
+    out = np.stack(out).astype(np.float32)
+    if self._cache is not None:
+      out.setflags(write=False)
+      self._cache[key] = out
+    return out
 
   def _frame(self, scene_index: int, time: float) -> np.ndarray:
     key = (scene_index, time)
@@ -171,6 +206,22 @@ def apply_augmentation(frames: np.ndarray, aug: Augmentation, crop: Tuple[int, i
   return np.ascontiguousarray(out)
 
 
+def apply_flow_augmentation(flows: np.ndarray, aug: Augmentation,
+                            crop: Tuple[int, int]) -> np.ndarray:
+  """``apply_augmentation`` for a sample's ``[2, H, W, 2]`` flows (to the first and the
+  last frame; (x, y) pixels): the same crop; a vertical flip negates y, a horizontal
+  flip x; a time reversal swaps the two flows. The RGB swap leaves them alone."""
+  ch, cw = crop
+  out = flows[:, aug.y0:aug.y0 + ch, aug.x0:aug.x0 + cw]
+  if aug.vflip:
+    out = out[:, ::-1] * np.array([1.0, -1.0], np.float32)
+  if aug.hflip:
+    out = out[:, :, ::-1] * np.array([-1.0, 1.0], np.float32)
+  if aug.reverse_time:
+    out = out[::-1]  # the flow to the new first frame is the one to the old last
+  return np.ascontiguousarray(out, np.float32)
+
+
 def to_float(frames: np.ndarray) -> np.ndarray:
   """uint8 → float32 in [0, 1] (``/255`` as the reference, after augmentation)."""
   return frames.astype(np.float32) / 255.0
@@ -214,6 +265,7 @@ class VFIInput:
     self.num_workers = int(num_workers) or os.cpu_count() or 1
     self.prefetch = max(0, int(prefetch))
     self._perm = (None, None)
+    self.keys = KEYS + (FLOW_KEYS if getattr(reader, "has_flows", False) else ())
 
   def permutation(self, epoch: int) -> np.ndarray:
     if self._perm[0] != epoch:
@@ -227,20 +279,24 @@ class VFIInput:
     j = self.process_index * self.local_batch_size + np.arange(self.local_batch_size)
     return j, self.permutation(epoch)[b * self.global_batch_size + j]
 
-  def sample(self, step: int, j: int, t: int) -> np.ndarray:
-    """Float32 ``[3, h, w, 3]`` augmented triplet ``t`` at position ``j`` of ``step``."""
+  def sample(self, step: int, j: int, t: int) -> Batch:
+    """Augmented triplet ``t`` at position ``j`` of ``step``: ``{key: float32 array}`` for
+    ``self.keys`` (``[h, w, 3]`` frames, ``[h, w, 2]`` flows)."""
     rng = np.random.default_rng([self.seed, int(step), int(j)])
     aug = sample_augmentation(rng, self.reader.height, self.reader.width, self.crop)
-    return to_float(apply_augmentation(self.reader.triplet(t), aug, self.crop))
+    frames = to_float(apply_augmentation(self.reader.triplet(t), aug, self.crop))
+    out = dict(zip(KEYS, frames))
+    if FLOW_KEYS[0] in self.keys:
+      out.update(zip(FLOW_KEYS, apply_flow_augmentation(self.reader.flows(t), aug, self.crop)))
+    return out
 
   def batch(self, step: int) -> Batch:
     """This process's batch of ``step`` (synchronous)."""
     j, t = self.positions(step)
     return self._collate([self.sample(step, a, b) for a, b in zip(j, t)], t)
 
-  @staticmethod
-  def _collate(samples: Sequence[np.ndarray], t: np.ndarray) -> Batch:
-    out = as_batch(samples)
+  def _collate(self, samples: Sequence[Batch], t: np.ndarray) -> Batch:
+    out = {k: np.stack([s[k] for s in samples]) for k in self.keys}
     out["index"] = np.asarray(t, np.int32)
     return out
 
