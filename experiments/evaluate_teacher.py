@@ -10,6 +10,9 @@ prints the PSNR of IFRNet's interpolated frame and of the neighbours' average
 against the exact middle frame (``data.triplets.SyntheticMidframes``,
 ``vfi_training.evaluate_psnr``). Gap 2 is what a real video can score (the
 teacher's training triplets); gap 1 is what Mono-ViFI asks of it (t ± ½).
+The last column is what flows could give: the two neighbours warped by the
+world's exact flows from the middle frame (``synthetic.render_flow``) and
+averaged, IFRNet's merge with perfect flows and an even mask.
 """
 
 import json
@@ -63,6 +66,30 @@ def _render_size(value):
   return h, w
 
 
+def exact_flow_psnr(reader, batch_size: int) -> float:
+  """Mean PSNR of ``(warp(first, flow0) + warp(last, flow1)) / 2`` against the middle frame,
+  with ``reader``'s exact flows (a ``SyntheticMidframes(flows=True)``)."""
+  # pylint: disable=import-outside-toplevel
+  import jax
+  import numpy as np
+  from mono_vifi_jax import vfi_training, warp
+  from mono_vifi_jax.data import triplets
+
+  @jax.jit
+  def mse(img0, imgt, img1, flow0, flow1):
+    blend = 0.5 * (warp.flow_warp(img0, flow0) + warp.flow_warp(img1, flow1))
+    return ((blend - imgt) ** 2).mean(axis=(1, 2, 3))
+
+  out = []
+  for start in range(0, len(reader), batch_size):
+    idx = range(start, min(start + batch_size, len(reader)))
+    frames = np.stack([triplets.to_float(reader.triplet(t)) for t in idx])
+    flows = np.stack([reader.flows(t) for t in idx])
+    out.append(np.asarray(mse(frames[:, 0], frames[:, 1], frames[:, 2], flows[:, 0],
+                              flows[:, 1])))
+  return float(np.mean(vfi_training.psnr(np.concatenate(out))))
+
+
 def main(argv=None) -> dict:
   """Prints and returns ``{"rows": [{"gap", "psnr", "psnr_average_baseline", ...}], ...}``."""
   args = cli.parse_flags(define_flags, argv, __doc__)
@@ -94,16 +121,20 @@ def main(argv=None) -> dict:
               else "")
   print(f"IFRNet-{size} at {width}x{height}{rendered}, {args.worlds} synthetic "
         f"{args.synthetic_family} test worlds x {args.frames} triplets per gap")
-  print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8}")
+  print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8} "
+        f"{'exact-flow blend dB':>20}")
   for gap in gaps:
     start = time.time()
     reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width,
-                                         render_size=render_size, family=args.synthetic_family)
+                                         render_size=render_size, family=args.synthetic_family,
+                                         flows=True)
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
+           "psnr_exact_flow_blend": exact_flow_psnr(reader, batch),
            "seconds": round(time.time() - start, 1)}
     rows.append(row)
-    print(f"{gap:>5g} {ev['psnr']:>10.2f} {ev['psnr_average_baseline']:>11.2f} {row['gain']:>+8.2f}")
+    print(f"{gap:>5g} {ev['psnr']:>10.2f} {ev['psnr_average_baseline']:>11.2f} {row['gain']:>+8.2f} "
+          f"{row['psnr_exact_flow_blend']:>20.2f}")
   result = {"vfi_size": size, "height": height, "width": width, "render_size": render_size,
             "family": args.synthetic_family,
             "worlds": seeds,

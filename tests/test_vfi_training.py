@@ -300,6 +300,9 @@ def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(
     assert r["gain"] == pytest.approx(r["psnr"] - r["psnr_average_baseline"])
   # Half the motion: the neighbours' average is closer to the middle frame at the 1-frame gap.
   assert res["rows"][0]["psnr_average_baseline"] > res["rows"][1]["psnr_average_baseline"]
+  # The neighbours warped by the exact flows are far closer to it than their average.
+  for r in res["rows"]:
+    assert r["psnr_exact_flow_blend"] > r["psnr_average_baseline"] + 3.0, r
   assert "IFRNet-small at 160x48" in capsys.readouterr().out
   # Rendered at a store's size and resized, as the teacher's training frames are.
   resized = tool.main(["--random_init", "--vfi_size", "small", "--height", "48", "--width", "160",
