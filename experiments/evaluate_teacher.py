@@ -127,7 +127,7 @@ def main(argv=None) -> dict:
     start = time.time()
     reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width,
                                          render_size=render_size, family=args.synthetic_family,
-                                         flows=True)
+                                         cache=True, flows=True)  # both scores read each frame
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
            "psnr_exact_flow_blend": exact_flow_psnr(reader, batch),
