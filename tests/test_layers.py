@@ -174,3 +174,24 @@ def test_max_pool_gradient_survives_xla_recomputation(rng):
   eager = jax.grad(loss)(kernel)
   jitted = jax.jit(jax.grad(loss))(kernel)
   assert max_rel_err(jitted, eager) < 1e-5
+
+
+class _Materialized(nn.Module):
+  @nn.compact
+  def __call__(self, x):
+    y = nn.relu(L.Conv2d(3, 1, name="conv")(x) + x)
+    return L.materialize(y, self)
+
+
+def test_materialize_is_the_identity_and_survives_xla(rng):
+  """Exactly ``x`` and exactly its gradient; the division it relies on is not simplified away."""
+  x = jnp.asarray(rng.standard_normal((2, 5, 6, 3)) * 1e3, jnp.float32)
+  module = _Materialized()
+  variables = module.init(jax.random.PRNGKey(0), x)
+  plain = lambda v, x: nn.relu(L.Conv2d(3, 1).apply({"params": v["params"]["conv"]}, x) + x)
+  np.testing.assert_array_equal(jax.jit(module.apply)(variables, x), jax.jit(plain)(variables, x))
+  g = lambda f: jax.jit(jax.grad(lambda v, x: jnp.sum(jnp.sin(f(v, x))), argnums=(0, 1)))(variables, x)
+  for a, b in zip(jax.tree_util.tree_leaves(g(module.apply)), jax.tree_util.tree_leaves(g(plain))):
+    np.testing.assert_array_equal(a, b)
+  hlo = jax.jit(module.apply).lower(variables, x).compile().as_text()
+  assert "divide" in hlo

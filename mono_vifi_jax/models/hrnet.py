@@ -17,6 +17,11 @@ Parameter names mirror the official state dict, ``encoder.<HRNet name>``:
   ``stage<s>.<m>.fuse_layers.<i>.<j>.<k>.{0,1}`` for ``j < i`` (stride-2 3×3
   conv + BN, ReLU between them).
 
+Every block's and module's output passes through ``layers.materialize`` (the
+identity, exactly): without it XLA's CPU fusion recomputes each branch's
+residual chain in every consumer, and the step compiles 1.5× and runs 1.45×
+slower (docs/performance.md).
+
 The decoder (``DHRNet.py:DepthDecoder``) keys are ``decoder.0`` … ``decoder.24``
 in the order of ``DECODER_ORDER``.
 """
@@ -28,7 +33,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mono_vifi_jax.models.layers import BatchNorm, Conv2d, Conv3x3, ConvBlock, ConvBlock1x1, normalize_image
+from mono_vifi_jax.models.layers import (BatchNorm, Conv2d, Conv3x3, ConvBlock, ConvBlock1x1, normalize_image,
+                                         materialize)
 from mono_vifi_jax.warp import resize_bilinear, upsample_nearest
 
 Array = jax.Array
@@ -72,7 +78,7 @@ class HRBasicBlock(nn.Module):
     norm = functools.partial(BatchNorm, use_running_average=not train, dtype=self.dtype)
     y = nn.relu(norm(name="bn1")(_conv(self.features, 3, 1, "conv1", self.dtype)(x)))
     y = norm(name="bn2")(_conv(self.features, 3, 1, "conv2", self.dtype)(y))
-    return nn.relu(y + x)
+    return materialize(nn.relu(y + x), self)
 
 
 class Bottleneck(nn.Module):
@@ -89,7 +95,7 @@ class Bottleneck(nn.Module):
     y = norm(name="bn3")(_conv(out_ch, 1, 1, "conv3", self.dtype)(y))
     if x.shape[-1] != out_ch:
       x = norm(name="downsample.1")(_conv(out_ch, 1, 1, "downsample.0", self.dtype)(x))
-    return nn.relu(y + x)
+    return materialize(nn.relu(y + x), self)
 
 
 class HighResolutionModule(nn.Module):
@@ -132,7 +138,7 @@ class HighResolutionModule(nn.Module):
       y = terms[0]
       for z in terms[1:]:
         y = y + z
-      out.append(nn.relu(y))
+      out.append(materialize(nn.relu(y), self))
     return out
 
 

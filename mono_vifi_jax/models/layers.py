@@ -420,3 +420,23 @@ def normalize_image(x: Array) -> Array:
 def seq_names(prefix: str, n: int) -> Sequence[str]:
   """``prefix.0 … prefix.(n−1)``: names of an ``nn.Sequential``/``ModuleList``."""
   return [f"{prefix}.{i}" for i in range(n)]
+
+
+def materialize(x: Array, module: nn.Module) -> Array:
+  """``x``, exactly, as a buffer that XLA's fusion does not recompute in each consumer.
+
+  XLA's loop fusion copies a cheap elementwise producer into every consumer, so
+  a residual chain (``relu(bn(conv(...)) + x)`` block after block) is
+  recomputed from the convolution outputs of all earlier blocks in each of its
+  consumers, forward and backward: the fusions, and the compile, grow with the
+  depth. A division is "expensive" to XLA and is never duplicated, so
+  ``x / 1`` is computed once and read by every consumer. The 1 is ``1 + 0·p``
+  of one of ``module``'s parameters ``p``, so that the algebraic simplifier
+  cannot remove the division; dividing by exactly 1 is the identity in IEEE
+  arithmetic, and so is its gradient. (A no-op while initialising.)
+  """
+  params = jax.tree_util.tree_leaves(module.variables.get("params", {})) if not module.is_initializing() else []
+  if not params:
+    return x
+  one = 1.0 + 0.0 * lax.stop_gradient(params[0].reshape(-1)[0].astype(x.dtype))
+  return x / one
