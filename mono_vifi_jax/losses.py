@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from mono_vifi_jax import warp
+
 Array = jax.Array
 
 SSIM_C1 = 0.01 ** 2
@@ -50,8 +52,7 @@ def _avg_pool3x3(x: Array) -> Array:
 
 def _reflect_pad1(x: Array) -> Array:
   """``ReflectionPad2d(1)`` on H and W (the edge pixel is not repeated)."""
-  pad = [(0, 0)] * (x.ndim - 3) + [(1, 1), (1, 1), (0, 0)]
-  return jnp.pad(x, pad, mode="reflect")
+  return warp.reflect_pad(x, 1, 1)
 
 
 def ssim(x: Array, y: Array) -> Array:

@@ -333,6 +333,44 @@ def upsample_nearest(x: Array, factor: int = 2) -> Array:
   return jnp.repeat(jnp.repeat(x, factor, axis=1), factor, axis=2)
 
 
+def _reflect_pad_axis(x: Array, pad: int, n: int, block: int) -> Array:
+  """Reflection pad of ``pad`` blocks at each end of ``x``'s ``[M, n·block]`` flat rows."""
+  if pad == 1 and n >= 2:
+    # jnp.pad's slices and concatenations, in its order, without the flip of one block.
+    x = jnp.concatenate([x[:, block:2 * block], x], axis=1)
+    return jnp.concatenate([x, x[:, -2 * block:-block]], axis=1)
+  x = jnp.pad(x.reshape(-1, n, block), ((0, 0), (pad, pad), (0, 0)), mode="reflect")
+  return x.reshape(x.shape[0], -1)
+
+
+def reflect_pad(x: Array, ph: int, pw: int) -> Array:
+  """``nn.ReflectionPad2d((pw, pw, ph, ph))`` of ``[..., H, W, C]`` (numpy ``reflect``).
+
+  The edge pixel is not repeated: row ``-1`` is row ``1``. The result is
+  ``[..., H + 2·ph, W + 2·pw, C]``.
+
+  It is ``jnp.pad(mode="reflect")``, one axis at a time, on flat views:
+
+  * first H, on the ``[-1, H·W·C]`` view, in blocks of ``W·C``;
+  * then W, on the ``[-1, W·C]`` view, in blocks of ``C``.
+
+  These are the same slices and concatenations, in the same order, as
+  ``jnp.pad`` over the NHWC array (a pad of one block needs no flip), so the
+  values and the gradient are the same bit for bit. But XLA CPU compiles
+  these rank-2 concatenations (rank 3 under ``vmap``) faster than those of the
+  rank-4 or rank-5 array, and runs them as fast (docs/performance.md).
+  """
+  *lead, h, w, c = x.shape
+  x = x.reshape(-1, h * w * c)
+  if ph:
+    x = _reflect_pad_axis(x, ph, h, w * c)
+    h += 2 * ph
+  if pw:
+    x = _reflect_pad_axis(x.reshape(-1, w * c), pw, w, c)
+    w += 2 * pw
+  return x.reshape(*lead, h, w, c)
+
+
 def resize_nearest(x: Array, size: Tuple[int, int]) -> Array:
   """PyTorch's legacy ``mode="nearest"`` resize: ``src = floor(dst * in / out)``.
 

@@ -149,6 +149,33 @@ def test_nearest(rng):
   np.testing.assert_array_equal(warp.upsample_nearest(img, 4), to_nhwc(ref))
 
 
+def test_reflect_pad_hand_computed():
+  x = jnp.arange(6.0).reshape(1, 2, 3, 1)  # rows [0 1 2], [3 4 5]
+  out = warp.reflect_pad(x, 1, 1)[0, ..., 0]
+  # The edge is not repeated: row -1 is row 1, column -1 is column 1.
+  np.testing.assert_array_equal(out, [[4, 3, 4, 5, 4], [1, 0, 1, 2, 1], [4, 3, 4, 5, 4],
+                                      [1, 0, 1, 2, 1]])
+
+
+@pytest.mark.parametrize("shape,ph,pw", [((2, 3, 10, 5), 1, 1), ((3, 2, 6, 7, 4), 1, 1),
+                                         ((1, 2, 2, 3), 1, 1), ((1, 5, 4, 2), 2, 0),
+                                         ((2, 4, 6, 3), 0, 3), ((1, 4, 5, 2), 3, 2)])
+def test_reflect_pad_is_jnp_pad_bit_for_bit(rng, shape, ph, pw):
+  """The flat views change nothing: values and gradients equal ``jnp.pad``'s exactly."""
+  x = jnp.asarray(rng.standard_normal(shape).astype(np.float32))
+  pads = [(0, 0)] * (len(shape) - 3) + [(ph, ph), (pw, pw), (0, 0)]
+  ref = jnp.pad(x, pads, mode="reflect")
+  out = jax.jit(warp.reflect_pad, static_argnums=(1, 2))(x, ph, pw)
+  np.testing.assert_array_equal(out, ref)
+  g = jnp.asarray(rng.standard_normal(ref.shape).astype(np.float32))
+  vjp = lambda f: jax.jit(lambda x: jax.vjp(f, x)[1](g)[0])(x)  # noqa: E731
+  np.testing.assert_array_equal(vjp(lambda x: warp.reflect_pad(x, ph, pw)),
+                                vjp(lambda x: jnp.pad(x, pads, mode="reflect")))
+  if len(shape) == 4:
+    torch_ref = torch.nn.ReflectionPad2d((pw, pw, ph, ph))(to_nchw(np.asarray(x)))
+    np.testing.assert_array_equal(out, to_nhwc(torch_ref))
+
+
 def test_rotate_matches_torch_affine_grid(rng):
   img = rng.standard_normal((3, 10, 16, 2)).astype(np.float32)
   angles = np.array([3.7, -4.2, 90.0], np.float32)

@@ -32,6 +32,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from mono_vifi_jax import warp
+
 Array = jax.Array
 Dtype = Any
 IntPair = Union[int, Tuple[int, int]]
@@ -99,7 +101,7 @@ class Conv2d(nn.Module):
     kernel = self.param("kernel", init, (kh, kw, in_ch // self.groups, self.features))
     dtype = self.dtype or x.dtype
     if self.padding_mode == "reflect" and (ph or pw):
-      x = jnp.pad(x, ((0, 0), (ph, ph), (pw, pw), (0, 0)), mode="reflect")
+      x = warp.reflect_pad(x, ph, pw)
       pads = ((0, 0), (0, 0))
     elif self.padding_mode in ("zeros", "reflect"):
       pads = ((ph, ph), (pw, pw))
