@@ -50,11 +50,6 @@ def _avg_pool3x3(x: Array) -> Array:
   return lax.reduce_window(x, 0.0, lax.add, window, (1,) * x.ndim, "VALID") / 9.0
 
 
-def _reflect_pad1(x: Array) -> Array:
-  """``ReflectionPad2d(1)`` on H and W (the edge pixel is not repeated)."""
-  return warp.reflect_pad(x, 1, 1)
-
-
 def ssim(x: Array, y: Array) -> Array:
   """Per-pixel, per-channel SSIM *dissimilarity* ``clip((1 - SSIM) / 2, 0, 1)``.
 
@@ -71,8 +66,8 @@ def ssim(x: Array, y: Array) -> Array:
   Returns:
     ``[B, H, W, C]`` in [0, 1].
   """
-  x = _reflect_pad1(_float(x))
-  y = _reflect_pad1(_float(y))
+  x = warp.reflect_pad(_float(x), 1, 1)  # ReflectionPad2d(1)
+  y = warp.reflect_pad(_float(y), 1, 1)
   mu_x = _avg_pool3x3(x)
   mu_y = _avg_pool3x3(y)
   sigma_x = _avg_pool3x3(x ** 2) - mu_x ** 2
