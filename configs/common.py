@@ -57,6 +57,9 @@ FIELD_HELP = {
                                         "exact (t, t+1/2, t+1) instead of the store's triplets",
     "teacher.pretrain_flow_weight": "not official: with teacher.pretrain_exact_midframes, the weight "
                                     "of the world's exact flows supervising the teacher's (0: off)",
+    "teacher.pretrain_time_reversal": "that pre-training reverses half of its triplets in time, as "
+                                      "the official one (off, not official: the video's direction "
+                                      "only, the one the depth step asks for)",
     "teacher.eval_size": "the teacher used at evaluation (IFRNet small officially)",
     "teacher.eval_weights": "its pretrained directory (empty: the training teacher, if the size "
                             "fits)",
@@ -147,6 +150,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.teacher.pretrain_steps = 0
   c.teacher.pretrain_exact_midframes = False
   c.teacher.pretrain_flow_weight = 0.0
+  c.teacher.pretrain_time_reversal = True
   c.teacher.eval_size = "small"
   c.teacher.eval_weights = ""
 
@@ -182,7 +186,8 @@ def from_scratch(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
   For networks that start from random weights instead of ImageNet's (none of it
   is official; docs/demo.md says why each part is there): a small IFRNet
-  pre-trained first on the run's own frames as the teacher (150 steps), a
+  pre-trained first on the run's own frames as the teacher (150 steps, its
+  triplets in the video's direction only), a
   ``warmup`` phase of 400 steps on the monocular objective at lr 1e-3 with the
   depth decoder at a tenth of it, the pose decoder started as forward motion,
   then a ``main`` phase that starts the multi-frame model as the single-frame
@@ -192,7 +197,10 @@ def from_scratch(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   c.teacher.size = "small"
   c.teacher.eval_size = "small"
   c.teacher.pretrain = True  # train the teacher first when teacher.weights is empty
-  c.teacher.pretrain_steps = 150  # it does not beat frame averaging in this budget (docs/demo.md)
+  c.teacher.pretrain_steps = 150
+  # With half of the triplets reversed the from-scratch teacher learns no flow in this budget;
+  # in the video's direction it beats frame averaging by 1.3 dB at t ± 1/2 (docs/demo.md).
+  c.teacher.pretrain_time_reversal = False
   c.model.init_pose_translation = (0.0, 0.0, -0.02)  # forward motion (3 of 4 seeds failed without)
   c.phases = ml_collections.ConfigDict({
       # The unnormalised decoder at 1e-4 in the warm-up (at 1e-3 its sigmoid saturates).

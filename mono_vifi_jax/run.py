@@ -65,6 +65,7 @@ def teacher_config(config: ml_collections.ConfigDict, workdir: str,
       vfi_config.optim.total_steps = config.teacher.pretrain_steps
     vfi_config.data.exact_midframes = config.teacher.pretrain_exact_midframes
     vfi_config.loss.flow_weight = config.teacher.pretrain_flow_weight
+    vfi_config.data.time_reversal = config.teacher.pretrain_time_reversal
     if config.data.name == "synthetic":
       vfi_config.data.name = "synthetic"
       vfi_config.data.synthetic_config = config.data.synthetic_config

@@ -445,7 +445,7 @@ def train_vfi(config, workdir: str, *, stop_at: Optional[int] = None,
   data = triplets.VFIInput(
       reader, crop=crop, global_batch_size=config.data.batch_size, seed=config.seed,
       process_index=jax.process_index(), process_count=jax.process_count(),
-      num_workers=config.data.num_workers)
+      num_workers=config.data.num_workers, time_reversal=config.data.time_reversal)
   total_steps = int(config.optim.total_steps) or int(config.optim.num_epochs) * data.steps_per_epoch
   step_fn, tx, _ = jit_train_step(config, total_steps, mesh)
 

@@ -79,6 +79,8 @@ def test_a_changed_config_is_refused_before_the_teacher_is_touched(tmp_path):
   wd = tmp_path / "run"
   config, vfi_config = run.teacher_config(_demo(tmp_path), str(wd), VFI_BASE)
   assert config.teacher.weights == str(wd / "vfi" / "vfi_weights") and vfi_config is not None
+  # The from-scratch teacher keeps its triplets in the video's order; the official one reverses.
+  assert not vfi_config.data.time_reversal and VFI_BASE.data.time_reversal
   ckpt_lib.save_config(str(wd), config.to_dict())
   ckpt_lib.save_config(str(wd / "vfi"), vfi_config.to_dict(), root=str(wd))
   run.check_workdir(_demo(tmp_path), str(wd), VFI_BASE)  # the same config passes

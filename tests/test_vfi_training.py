@@ -1,5 +1,6 @@
 """IFRNet pre-training: optimiser and clip vs PyTorch, augmentation, the loop, exact resume."""
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -147,6 +148,33 @@ def test_augmentation_draws():
   assert {d.y0 for d in draws} == set(range(9)) and {d.x0 for d in draws} == set(range(13))
   with pytest.raises(ValueError, match="does not fit"):
     triplets.sample_augmentation(rng, 16, 32, (20, 8))
+
+
+def test_time_reversal_off_keeps_every_other_draw_and_the_video_order(rng):
+  """Not official (data.time_reversal=False): the same crops and coins, no triplet reversed."""
+  on = [triplets.sample_augmentation(np.random.default_rng(s), 16, 32, (8, 20)) for s in range(200)]
+  off = [triplets.sample_augmentation(np.random.default_rng(s), 16, 32, (8, 20), False)
+         for s in range(200)]
+  assert any(a.reverse_time for a in on) and not any(a.reverse_time for a in off)
+  for a, b in zip(on, off):
+    assert dataclasses.replace(a, reverse_time=False) == b
+  reader = triplets.TripletReader(fake_split(rng, n_frames=10), 16, 32)
+  make = lambda **kw: triplets.VFIInput(reader, crop=(8, 16), global_batch_size=4, seed=7, **kw)
+  official, forward = make(), make(time_reversal=False)
+  reversed_seen = False
+  for step in range(4):
+    j, t = official.positions(step)
+    a, b = official.batch(step), forward.batch(step)
+    np.testing.assert_array_equal(a["index"], b["index"])
+    np.testing.assert_array_equal(a["imgt"], b["imgt"])
+    for k in range(len(j)):
+      aug = triplets.sample_augmentation(np.random.default_rng([7, step, int(j[k])]), 16, 32,
+                                         (8, 16))
+      first, last = ("img1", "img0") if aug.reverse_time else ("img0", "img1")
+      reversed_seen |= aug.reverse_time
+      np.testing.assert_array_equal(b["img0"][k], a[first][k])
+      np.testing.assert_array_equal(b["img1"][k], a[last][k])
+  assert reversed_seen
 
 
 def test_batches_are_deterministic_and_shard_consistently(rng):

@@ -180,15 +180,22 @@ class Augmentation:
 
 
 def sample_augmentation(rng: np.random.Generator, height: int, width: int,
-                        crop: Tuple[int, int]) -> Augmentation:
-  """Draws, in the reference's order: crop row, crop column, then the four coins."""
+                        crop: Tuple[int, int], time_reversal: bool = True) -> Augmentation:
+  """Draws, in the reference's order: crop row, crop column, then the four coins.
+
+  ``time_reversal=False`` (not official) still draws the last coin, so that every
+  other draw is the same, and never reverses the triplet: the training pairs keep
+  the video's direction of motion, the one Mono-ViFI asks the teacher for.
+  """
   ch, cw = crop
   if not (0 < ch <= height and 0 < cw <= width):
     raise ValueError(f"crop {ch}x{cw} does not fit the {height}x{width} frames")
   y0 = int(rng.integers(0, height - ch + 1))
   x0 = int(rng.integers(0, width - cw + 1))
-  return Augmentation(y0, x0, swap_rgb=bool(rng.random() < 0.5), vflip=bool(rng.random() < 0.3),
-                      hflip=bool(rng.random() < 0.5), reverse_time=bool(rng.random() < 0.5))
+  swap_rgb, vflip, hflip = rng.random() < 0.5, rng.random() < 0.3, rng.random() < 0.5
+  reverse_time = rng.random() < 0.5
+  return Augmentation(y0, x0, swap_rgb=bool(swap_rgb), vflip=bool(vflip), hflip=bool(hflip),
+                      reverse_time=bool(reverse_time) and bool(time_reversal))
 
 
 def apply_augmentation(frames: np.ndarray, aug: Augmentation, crop: Tuple[int, int]) -> np.ndarray:
@@ -244,11 +251,14 @@ class VFIInput:
     process_index, process_count: this process's slice of each global batch.
     num_workers: decoding threads (0 = one per CPU core); ``prefetch``:
       batches prepared ahead.
+    time_reversal: reverse half of the triplets in time, as the reference does;
+      False (not official) keeps every triplet in the video's order
+      (``sample_augmentation``).
   """
 
   def __init__(self, reader: TripletReader, *, crop: Tuple[int, int], global_batch_size: int,
                seed: int, process_index: int = 0, process_count: int = 1,
-               num_workers: int = 2, prefetch: int = 2):
+               num_workers: int = 2, prefetch: int = 2, time_reversal: bool = True):
     if global_batch_size % process_count:
       raise ValueError(f"batch {global_batch_size} is not divisible by {process_count} processes")
     self.reader = reader
@@ -257,6 +267,7 @@ class VFIInput:
     self.local_batch_size = self.global_batch_size // process_count
     self.process_index = int(process_index)
     self.seed = int(seed)
+    self.time_reversal = bool(time_reversal)
     self.steps_per_epoch = len(reader) // self.global_batch_size
     if self.steps_per_epoch < 1:
       raise ValueError(f"{reader.split.name}: {len(reader)} triplets, fewer than one batch of "
@@ -283,7 +294,8 @@ class VFIInput:
     """Augmented triplet ``t`` at position ``j`` of ``step``: ``{key: float32 array}`` for
     ``self.keys`` (``[h, w, 3]`` frames, ``[h, w, 2]`` flows)."""
     rng = np.random.default_rng([self.seed, int(step), int(j)])
-    aug = sample_augmentation(rng, self.reader.height, self.reader.width, self.crop)
+    aug = sample_augmentation(rng, self.reader.height, self.reader.width, self.crop,
+                              self.time_reversal)
     frames = to_float(apply_augmentation(self.reader.triplet(t), aug, self.crop))
     out = dict(zip(KEYS, frames))
     if FLOW_KEYS[0] in self.keys:
