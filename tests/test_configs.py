@@ -63,6 +63,7 @@ def test_folder_scratch_is_the_demo_recipe_on_a_folder_store():
   differ = {k for k in demo if scratch[k] != demo[k]}
   assert differ == {"name", "data.name", "data.num_workers"}, differ
   assert scratch["data.name"] == "folder" and scratch["teacher.pretrain"]
+  assert not scratch["teacher.pretrain_time_reversal"]  # the from-scratch teacher (docs/demo.md)
   # The plain one is official: one phase, the Mono-ViFI objective at optim.lr.
   assert folder.get_config().phases.to_dict() == {"main": common.phase("mono_vifi").to_dict()}
   with pytest.raises(ValueError, match="unknown folder config 'scratchy'"):
