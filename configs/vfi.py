@@ -58,8 +58,8 @@ def get_config(arg: str = "synthetic") -> ml_collections.ConfigDict:
   c.data.cache_frames = False  # keep resized frames in memory (small stores)
   c.data.exact_midframes = False  # not official: train on exact (t, t+1/2, t+1) (synthetic only)
   # Reverse half of the training triplets in time (the official augmentation). Not official:
-  # False keeps the video's direction of motion, the only one the depth step asks for; with it
-  # a teacher trained from scratch learns flows at all (docs/demo.md).
+  # False keeps the video's direction of motion, the only one the depth step asks for; only
+  # then does a teacher trained from scratch learn flows in a few hundred steps (docs/demo.md).
   c.data.time_reversal = True
   c.data.num_workers = 0  # host decoding threads (0 = one per CPU core)
   c.data.batch_size = 16
