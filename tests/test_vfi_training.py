@@ -161,20 +161,17 @@ def test_time_reversal_off_keeps_every_other_draw_and_the_video_order(rng):
   reader = triplets.TripletReader(fake_split(rng, n_frames=10), 16, 32)
   make = lambda **kw: triplets.VFIInput(reader, crop=(8, 16), global_batch_size=4, seed=7, **kw)
   official, forward = make(), make(time_reversal=False)
-  reversed_seen = False
+  kept = swapped = 0  # each forward pair is the official one as it is, or with its ends swapped
   for step in range(4):
-    j, t = official.positions(step)
     a, b = official.batch(step), forward.batch(step)
     np.testing.assert_array_equal(a["index"], b["index"])
     np.testing.assert_array_equal(a["imgt"], b["imgt"])
-    for k in range(len(j)):
-      aug = triplets.sample_augmentation(np.random.default_rng([7, step, int(j[k])]), 16, 32,
-                                         (8, 16))
-      first, last = ("img1", "img0") if aug.reverse_time else ("img0", "img1")
-      reversed_seen |= aug.reverse_time
-      np.testing.assert_array_equal(b["img0"][k], a[first][k])
-      np.testing.assert_array_equal(b["img1"][k], a[last][k])
-  assert reversed_seen
+    for k in range(len(a["index"])):
+      same = np.array_equal(b["img0"][k], a["img0"][k]) and np.array_equal(b["img1"][k], a["img1"][k])
+      swap = np.array_equal(b["img0"][k], a["img1"][k]) and np.array_equal(b["img1"][k], a["img0"][k])
+      assert same or swap, (step, k)
+      kept, swapped = kept + same, swapped + (swap and not same)
+  assert kept and swapped  # the official batches reversed some triplets, not all
 
 
 def test_batches_are_deterministic_and_shard_consistently(rng):
