@@ -45,6 +45,8 @@ FIELD_HELP = {
                           "a run's weights)",
     "model.init_pose_translation": "not official: (tx, ty, tz), a fresh pose decoder's constant "
                                    "motion (empty: off)",
+    "model.init_pose_keep_kernel": "not official: with init_pose_translation, keep the decoder's "
+                                   "last kernel (the prior is added to its output)",
 
     "teacher.size": "the frozen training teacher: IFRNet small or large (large in every official "
                     "config)",
@@ -95,7 +97,7 @@ FIELD_HELP = {
 
 
 def phase(objective: str = "mono_vifi", start: int = 0, lr: float = 0.0,
-          lr_scales=None, init: str = "") -> ml_collections.ConfigDict:
+          lr_scales=None, init: str = "", strides=(1,)) -> ml_collections.ConfigDict:
   """One stage of a run (``trainer.Phase`` reads it).
 
   Args:
@@ -108,9 +110,13 @@ def phase(objective: str = "mono_vifi", start: int = 0, lr: float = 0.0,
     init: what happens to the parameters when the phase starts: ``""`` or
       ``multi_from_single`` (the multi-frame decoder and fusion start as the
       single-frame model; ``mono_vifi.multi_from_single``).
+    strides: the frame gaps of the phase's triplets (``frame_store.with_strides``):
+      ``(1,)`` is the dataset's own (official); ``(1, 2)`` adds triplets two frames
+      apart, so that a pose network sees more than one gap (not official).
   """
   return ml_collections.ConfigDict({"objective": objective, "start": start, "lr": lr,
-                                    "lr_scales": dict(lr_scales or {}), "init": init})
+                                    "lr_scales": dict(lr_scales or {}), "init": init,
+                                    "strides": tuple(strides)})
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -141,6 +147,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.use_pi = False
   c.model.init_weights = ""
   c.model.init_pose_translation = ()  # not official: (tx, ty, tz)
+  c.model.init_pose_keep_kernel = False  # not official: keep net.3's kernel with that prior
 
   c.teacher = ml_collections.ConfigDict()
   c.teacher.size = "large"

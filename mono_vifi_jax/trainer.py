@@ -75,8 +75,9 @@ def initial_variables(config: ml_collections.ConfigDict, nets: mono_vifi.Network
   """Fresh variables, overwritten by ``config.model.init_weights`` (any subset of the networks).
 
   ``config.model.init_pose_translation`` (when set) starts the pose decoder from that
-  constant motion (``models.pose.constant_motion_params``) before the weights
-  are loaded, so loaded pose weights win.
+  constant motion (``models.pose.constant_motion_params``; with
+  ``config.model.init_pose_keep_kernel`` that motion is added to the untrained
+  decoder's output) before the weights are loaded, so loaded pose weights win.
   """
   prior = tuple(config.model.init_pose_translation)
   if prior and len(prior) != 3:
@@ -85,7 +86,8 @@ def initial_variables(config: ml_collections.ConfigDict, nets: mono_vifi.Network
   variables = nets.init(rng, config.data.height, config.data.width)
   if prior:
     pose = variables["pose"]
-    variables["pose"] = {**pose, "params": pose_lib.constant_motion_params(pose["params"], prior)}
+    variables["pose"] = {**pose, "params": pose_lib.constant_motion_params(
+        pose["params"], prior, keep_kernel=bool(config.model.init_pose_keep_kernel))}
   if config.model.init_weights:
     loaded, _ = pretrained_io.load_pretrained(config.model.init_weights)
     for name, value in loaded.items():
@@ -133,6 +135,7 @@ class Phase:
     lr: a constant learning rate, or 0 for ``config.optim.lr`` with its decay.
     lr_scales: ``((network, multiplier), ...)`` of that rate.
     init: a key of ``PHASE_INITS`` applied to the parameters at ``start``, or "".
+    strides: the frame gaps of its triplets (``frame_store.with_strides``).
   """
   name: str
   objective: str
@@ -140,6 +143,7 @@ class Phase:
   lr: float = 0.0
   lr_scales: Tuple[Tuple[str, float], ...] = ()
   init: str = ""
+  strides: Tuple[int, ...] = (1,)
 
   @property
   def step_key(self):
@@ -149,7 +153,8 @@ class Phase:
   def describe(self) -> str:
     rate = f"lr {self.lr:g}" if self.lr > 0 else "config.optim.lr and its decay"
     scales = "".join(f", {n} at {m:g}x" for n, m in self.lr_scales)
-    return f"the {self.objective} objective at {rate}{scales}"
+    gaps = "" if self.strides == (1,) else f", triplets {self.strides} frames apart"
+    return f"the {self.objective} objective at {rate}{scales}{gaps}"
 
 
 def phases(config: ml_collections.ConfigDict) -> List[Phase]:
@@ -169,7 +174,10 @@ def phases(config: ml_collections.ConfigDict) -> List[Phase]:
                        f"{list(mono_vifi.TRAINED)}")
     if p.lr < 0:
       raise ValueError(f"{where}.lr must be >= 0 (0: config.optim.lr), got {p.lr}")
-    out.append(Phase(name, p.objective, int(p.start), float(p.lr), scales, p.init))
+    strides = tuple(sorted(int(v) for v in p.get("strides", (1,))))
+    if not strides or strides[0] < 1 or len(set(strides)) != len(strides):
+      raise ValueError(f"{where}.strides must be distinct frame gaps >= 1, got {strides}")
+    out.append(Phase(name, p.objective, int(p.start), float(p.lr), scales, p.init, strides))
   out.sort(key=lambda p: p.start)
   if not out or out[0].start != 0:
     raise ValueError(f"config.phases: the first phase must start at step 0, got "
@@ -199,6 +207,18 @@ def phase_schedule(run_phases: Sequence[Phase], main: Callable[[Any], Any]) -> C
         lr = jnp.where(inside, jnp.float32(p.lr), lr)
     return lr
   return schedule
+
+
+def phase_batches(run_phases: Sequence[Phase], pipes, start: int, end: int):
+  """The host batches of steps ``start .. end - 1``, each from its phase's pipeline.
+
+  ``pipes`` maps a phase's ``strides`` to its ``batching.TrainPipeline``; a batch is a
+  pure function of the step, so a resumed run yields the batches of an unbroken one.
+  """
+  for p, p_end in zip(run_phases, [q.start for q in run_phases[1:]] + [end]):
+    lo, hi = max(start, p.start), min(p_end, end)
+    if hi > lo:
+      yield from pipes[p.strides].iterate(lo, hi - lo)
 
 
 def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
@@ -235,25 +255,29 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
 
   # Data.
   split = open_dataset(config, workdir, config.data.train_split)
-  pipe = batching.TrainPipeline(
-      split,
-      height=config.data.height,
-      width=config.data.width,
-      global_batch_size=config.data.batch_size,
-      seed=config.seed,
-      process_index=jax.process_index(),
-      process_count=jax.process_count(),
-      use_affine=config.loss.use_affine,
-      shared_color_jitter=config.data.shared_color_jitter,
-      num_workers=config.data.num_workers or None)
-  steps_per_epoch = pipe.steps_per_epoch
+  run_phases = phases(config)
+  # One pipeline per set of triplet strides; stride 1's sets the epoch length.
+  pipes = {}
+  for strides in [(1,)] + [p.strides for p in run_phases]:
+    if strides not in pipes:
+      pipes[strides] = batching.TrainPipeline(
+          frame_store.with_strides(split, strides),
+          height=config.data.height,
+          width=config.data.width,
+          global_batch_size=config.data.batch_size,
+          seed=config.seed,
+          process_index=jax.process_index(),
+          process_count=jax.process_count(),
+          use_affine=config.loss.use_affine,
+          shared_color_jitter=config.data.shared_color_jitter,
+          num_workers=config.data.num_workers or None)
+  steps_per_epoch = pipes[(1,)].steps_per_epoch
   total_steps = (config.optim.total_steps if config.optim.total_steps > 0 else
                  steps_per_epoch * config.optim.num_epochs)
 
   # Networks, state, mesh.
   nets = build_networks(config)
   tx = ts.make_optimizer(config.optim.lr, weight_decay=config.optim.weight_decay)
-  run_phases = phases(config)
   schedule = phase_schedule(run_phases, ts.step_decay_schedule(
       config.optim.lr, steps_per_epoch, list(config.optim.decay_epochs)))
   mesh = training.make_data_mesh()
@@ -310,7 +334,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       steps_per_epoch=steps_per_epoch, eval_every_steps=config.evals.every_steps,
       eval_every_epochs=config.evals.every_epochs)
   try:
-    batches = training.on_devices(pipe.iterate(start, total_steps - start),
+    batches = training.on_devices(phase_batches(run_phases, pipes, start, total_steps),
                                   training.batch_sharded(mesh), keys=mono_vifi.BATCH_KEYS)
     state, last = training.train_loop(
         state, batches, step_for=step_for, start=start, end=total_steps, total_steps=total_steps,
@@ -318,6 +342,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
         evaluate=None if evaluate_fn is None else lambda s, done: evaluate_fn(s, nets, done))
   finally:
     writer.close()
-    pipe.close()
+    for pipe in pipes.values():
+      pipe.close()
     checkpointer.close()
   return state, last

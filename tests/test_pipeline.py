@@ -317,6 +317,36 @@ def test_triplets_from_sequences():
                                 [[0, 1, 2], [1, 2, 3]])
 
 
+def test_with_strides_spans_the_gaps_within_each_sequence():
+  # Two sequences: frames 0-5 and 10-14 (the stride-1 triplets never cross them).
+  trip = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5], [10, 11, 12], [11, 12, 13],
+                   [12, 13, 14]], np.int64)
+  sp = frame_store.FrameSplit(list(range(15)), trip, "two")
+  assert frame_store.with_strides(sp, (1,)) is sp
+  two = frame_store.with_strides(sp, (2, 1))  # stride 1 first, whatever the order given
+  np.testing.assert_array_equal(two.triplets[:len(trip)], trip)
+  np.testing.assert_array_equal(two.triplets[len(trip):], [[0, 2, 4], [1, 3, 5], [10, 12, 14]])
+  assert two.source is sp.source and "strides (1, 2)" in two.name
+  np.testing.assert_array_equal(frame_store.with_strides(sp, (2,)).triplets,
+                                [[0, 2, 4], [1, 3, 5], [10, 12, 14]])
+  with pytest.raises(DataError, match="no triplet spans 3 frames"):
+    frame_store.with_strides(sp, (3,))
+  for bad in [(), (0,), (1, 1)]:
+    with pytest.raises(DataError, match="distinct positive"):
+      frame_store.with_strides(sp, bad)
+
+
+def test_a_strided_split_reads_the_frames_two_apart(split):
+  two = frame_store.with_strides(split, (2,))
+  with _pipe(two, use_affine=False) as pipe:
+    t = int(pipe.local_indices(0)[0])
+  prev, centre, nxt = (int(v) for v in two.triplets[t])
+  assert (centre - prev, nxt - centre) == (2, 2)
+  frames = frame_store.read_triplet(two, t)
+  for got, want in zip(frames, (prev, centre, nxt)):
+    np.testing.assert_array_equal(got["image"], split.source[want]["image"])
+
+
 def test_reads_synthetic_store(tmp_path):
   from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
   builder = synthetic_tfds.prepare(str(tmp_path), "tiny")

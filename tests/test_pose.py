@@ -18,7 +18,7 @@ from torch_ref import max_rel_err, to_nhwc, torch
 from mono_vifi_jax import geometry, weights
 from mono_vifi_jax.data import synthetic
 from mono_vifi_jax.models import pretrained
-from mono_vifi_jax.models.pose import PoseDecoder, PoseEncoder, constant_motion_params
+from mono_vifi_jax.models.pose import POSE_SCALE, PoseDecoder, PoseEncoder, constant_motion_params
 from mono_vifi_jax.models.resnet import ResNetEncoder
 
 B, H, W = 2, 64, 192
@@ -140,6 +140,22 @@ def test_constant_motion_params_give_that_motion_for_any_input():
   assert aa.shape == t.shape == (B, NUM_FRAMES, 3)
   np.testing.assert_array_equal(aa, 0.0)
   np.testing.assert_allclose(t, np.broadcast_to(translation, (B, NUM_FRAMES, 3)), rtol=1e-6)
+
+
+def test_keep_kernel_adds_the_motion_to_the_untrained_output():
+  variables = PoseDecoder().init(jax.random.PRNGKey(0), jnp.zeros((1, 2, 6, 512)))
+  translation = (0.003, -0.001, -0.02)
+  params = constant_motion_params(variables["params"], translation, keep_kernel=True)
+  np.testing.assert_array_equal(params["net.3"]["kernel"], variables["params"]["net.3"]["kernel"])
+  feats = jax.random.normal(jax.random.PRNGKey(1), (B, 2, 6, 512))
+  aa0, t0 = jitted_decoder()(variables, feats)
+  aa, t = jitted_decoder()({"params": params}, feats)
+  # The bias's share of the spatial mean is the bias itself: swapping biases shifts the output
+  # by (new − old bias) · POSE_SCALE.
+  old = POSE_SCALE * np.asarray(variables["params"]["net.3"]["bias"]).reshape(NUM_FRAMES, 6)
+  np.testing.assert_allclose(t, t0 - old[:, 3:] + np.asarray(translation), atol=1e-6)
+  np.testing.assert_allclose(aa, aa0 - old[:, :3], atol=1e-6)
+  assert float(np.std(np.asarray(t)[:, 0, 2])) > 0  # the output still depends on the input
 
 
 def test_forward_driving_is_negative_tz_in_the_decoder_convention():

@@ -119,6 +119,11 @@ def test_initial_pose_translation_is_applied_and_checked(data_dir):
   last = variables["pose"]["params"]["net.3"]
   np.testing.assert_array_equal(last["kernel"], 0.0)
   np.testing.assert_allclose(last["bias"].reshape(2, 6), [[0, 0, 0, 0, 0, -2.0]] * 2, rtol=1e-6)
+  c.model.init_pose_keep_kernel = True
+  kept = trainer.initial_variables(c, nets, jax.random.PRNGKey(0))["pose"]["params"]["net.3"]
+  fresh = nets.init(jax.random.PRNGKey(0), c.data.height, c.data.width)["pose"]["params"]["net.3"]
+  np.testing.assert_array_equal(kept["kernel"], fresh["kernel"])
+  np.testing.assert_array_equal(kept["bias"], last["bias"])
   c.model.init_pose_translation = (0.0, -0.02)
   with pytest.raises(
       ValueError, match=r"config.model.init_pose_translation must be empty or \(tx, ty, tz\)"):
@@ -246,3 +251,26 @@ def test_device_batches_are_copied_one_ahead_in_order():
   assert isinstance(first["K"], jax.Array) and float(first["K"][0, 0, 0]) == 0
   rest = [float(b["K"][0, 0, 0]) for b in out]
   assert rest == [1, 2, 3] and pulled == [0, 1, 2, 3]
+
+
+def test_each_phase_reads_the_triplets_of_its_strides():
+  c = synthetic_demo.get_config()
+  c.phases.warmup.strides = (2, 1)
+  run_phases = trainer.phases(c)
+  assert [p.strides for p in run_phases] == [(1, 2), (1,)]
+  assert "(1, 2) frames apart" in run_phases[0].describe()
+
+  class Pipe:  # stands in for a TrainPipeline: its batches name it and their step
+    def __init__(self, name):
+      self.name = name
+
+    def iterate(self, start, num_steps):
+      return iter([(self.name, s) for s in range(start, start + num_steps)])
+
+  pipes = {(1, 2): Pipe("mixed"), (1,): Pipe("plain")}
+  start = c.phases.main.start
+  got = list(trainer.phase_batches(run_phases, pipes, start - 2, start + 2))
+  assert got == [("mixed", start - 2), ("mixed", start - 1), ("plain", start), ("plain", start + 1)]
+  c.phases.warmup.strides = (0, 1)
+  with pytest.raises(ValueError, match="phases.warmup.strides"):
+    trainer.phases(c)

@@ -377,6 +377,45 @@ def triplets_from_sequences(sequence: Sequence, frame_index: Sequence) -> np.nda
   return np.array(out, np.int64).reshape(-1, 3)
 
 
+def with_strides(split: FrameSplit, strides: Sequence[int]) -> FrameSplit:
+  """``split`` with triplets ``s`` frames apart for each ``s`` in ``strides``, stride 1 first.
+
+  The stride-``s`` triplet of a centre ``c`` is ``(prev^s(c), c, next^s(c))``, where
+  ``prev`` and ``next`` follow the split's own (stride-1) triplets, so it exists when the
+  chain of triplets reaches ``s`` frames to each side of ``c`` (frames of one sequence;
+  no sequence metadata is needed). ``strides=(1,)`` returns ``split`` itself.
+
+  Raises:
+    DataError: a stride below 1, a repeated stride, or one that leaves no triplet.
+  """
+  strides = [int(s) for s in strides]
+  if not strides or min(strides) < 1 or len(set(strides)) != len(strides):
+    raise DataError(f"strides={tuple(strides)}", "not distinct positive frame gaps",
+                    "Use e.g. (1,) or (1, 2)")
+  if strides == [1]:
+    return split
+  trip = np.asarray(split.triplets, np.int64).reshape(-1, 3)
+  prev = dict(zip(trip[:, 1].tolist(), trip[:, 0].tolist()))
+  nxt = dict(zip(trip[:, 1].tolist(), trip[:, 2].tolist()))
+  out = []
+  for s in sorted(strides):
+    rows = []
+    for c in trip[:, 1].tolist():
+      p, n = c, c
+      for _ in range(s - 1):
+        p, n = prev.get(p), nxt.get(n)
+        if p is None or n is None:
+          break
+      if p is not None and n is not None and p in prev and n in nxt:
+        rows.append((prev[p], c, nxt[n]))
+    if not rows:
+      raise DataError(split.name, f"no triplet spans {s} frames to each side",
+                      "Use smaller strides or longer sequences")
+    out.append(np.array(rows, np.int64))
+  return dataclasses.replace(split, triplets=np.concatenate(out),
+                             name=f"{split.name} (strides {tuple(sorted(strides))})")
+
+
 def _store_builder(store_dir: PathLike):
   """The TFDS builder of a frame store's directory, or ``DataError`` naming it."""
   store_dir = pathlib.Path(store_dir)

@@ -78,11 +78,15 @@ class PoseDecoder(nn.Module):
     return out[..., :3], out[..., 3:]
 
 
-def constant_motion_params(params: Mapping[str, Any], translation: Sequence[float]):
+def constant_motion_params(params: Mapping[str, Any], translation: Sequence[float], *,
+                           keep_kernel: bool = False):
   """PoseDecoder ``params`` whose output is one fixed motion, whatever the input.
 
   The last conv (``net.3``) gets a zero kernel and the bias that makes every
   predicted transform "no rotation, ``translation``"; the other layers are kept.
+  With ``keep_kernel`` the last conv keeps its kernel, so the output is that
+  motion plus the untrained decoder's input-dependent term (and the layers
+  before it get a gradient from the first step).
   Not in the official code (its decoder starts from PyTorch's default init):
   ``config.model.init_pose_translation`` uses it to start a from-scratch run from a
   motion prior, e.g. a camera driving forward (README, "The built-in demo").
@@ -94,6 +98,7 @@ def constant_motion_params(params: Mapping[str, Any], translation: Sequence[floa
       *without* inversion, in the network's units (camera axes x right, y down,
       z forward): a camera moving forward between the two input frames is
       ``(0, 0, -s)``.
+    keep_kernel: keep ``net.3``'s kernel instead of zeroing it.
 
   Returns:
     A new params dict (``params`` is not modified).
@@ -102,4 +107,5 @@ def constant_motion_params(params: Mapping[str, Any], translation: Sequence[floa
   frames = last["bias"].shape[0] // 6
   motion = np.concatenate([np.zeros(3), np.asarray(translation, np.float64)]) / POSE_SCALE
   bias = jnp.asarray(np.tile(motion, frames), last["bias"].dtype)
-  return {**params, "net.3": {"kernel": jnp.zeros_like(last["kernel"]), "bias": bias}}
+  kernel = last["kernel"] if keep_kernel else jnp.zeros_like(last["kernel"])
+  return {**params, "net.3": {"kernel": kernel, "bias": bias}}
