@@ -82,9 +82,12 @@ FIELD_HELP = {
                             "(off: target t alone; an ablation)",
     "loss.multi_frame": "the multi-frame model's terms and its consistency with the single-frame "
                         "one (off: single-frame terms only; an ablation)",
+    "loss.virtual_pose": "network (official): the virtual targets' poses from pose-network "
+                         "calls; interpolated (not official): from the real pairs' under "
+                         "constant velocity",
 
-    "phases": "the run's stages by name, each {start, objective, lr, lr_scales, init}, in the "
-              "order of their start steps (mono_vifi_jax/trainer.py, Phase)",
+    "phases": "the run's stages by name, each {start, objective, lr, lr_scales, init, strides}, "
+              "in the order of their start steps (mono_vifi_jax/trainer.py, Phase)",
 
     "evals.every_epochs": "epochs between evaluations on the test split; may change on resume",
     "evals.every_steps": "steps between evaluations (0: off); may change on resume",
@@ -176,6 +179,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.use_affine = True
   c.loss.virtual_targets = True
   c.loss.multi_frame = True
+  c.loss.virtual_pose = "network"  # official; "interpolated": not official
 
   # The official run is one phase: the Mono-ViFI objective at optim.lr throughout.
   c.phases = ml_collections.ConfigDict({"main": phase("mono_vifi")})

@@ -30,7 +30,7 @@ Depth convention: networks output a sigmoid *disparity* ``disp`` in (0, 1);
 
 import dataclasses
 import functools
-from typing import Any, Dict, Mapping, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -322,11 +322,13 @@ def _intrinsics(batch: Batch) -> Tuple[Array, Array]:
 
 
 def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds: Array, *,
-                     train: bool, data_shards: int = 1):
+                     train: bool, data_shards: int = 1, mix: Optional[np.ndarray] = None):
   """Pose calls on the pairs (firsts[i], seconds[i]), the earlier frame first.
 
   Even calls are backward pairs (inverted: T_target→earlier), odd calls forward
-  ones (T_target→later), as the reference's ``predict_poses``.
+  ones (T_target→later), as the reference's ``predict_poses``. With ``mix``
+  (``[K, calls]``) the K transforms are built from those linear combinations of
+  the calls' (axis-angle, translation) instead (``virtual_pose_mix``).
 
   Returns:
     ``(t_prev [K/2, B, 4, 4], t_next [K/2, B, 4, 4], new pose-encoder statistics)``.
@@ -341,9 +343,31 @@ def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds
       data_shards=data_shards)
   axisangle, translation = map_calls(
       lambda f: nets.pose.apply({"params": params["pose"]}, f), feats, data_shards=data_shards)
-  t_fwd = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], False)
-  t_inv = geometry.transformation_from_parameters(axisangle[:, :, 0], translation[:, :, 0], True)
+  axisangle, translation = axisangle[:, :, 0], translation[:, :, 0]  # [calls, B, 3]
+  if mix is not None:
+    combine = lambda v: jnp.einsum("kc,cbi->kbi", jnp.asarray(mix, v.dtype), v)
+    axisangle, translation = combine(axisangle), combine(translation)
+  t_fwd = geometry.transformation_from_parameters(axisangle, translation, False)
+  t_inv = geometry.transformation_from_parameters(axisangle, translation, True)
   return t_inv[0::2], t_fwd[1::2], stats
+
+
+VIRTUAL_POSES = ("network", "interpolated")
+
+
+def virtual_pose_mix(embt: float = EMBT) -> np.ndarray:
+  """``[6, 2]``: the six pose pairs' motions from the real pairs' under constant velocity.
+
+  Rows follow ``compute_losses``' six pose pairs, (−1, 0), (0, +1), (−1, nt),
+  (nt, +1), (−1, pt), (pt, +1), with nt at time −1 + embt and pt at embt;
+  columns are the real pairs (−1, 0) and (0, +1). A pair's motion is the sum of
+  the fractions of the two real intervals it spans: (−1, nt) is ``embt`` of the
+  first, (nt, +1) the rest of it and all of the second. Not official
+  (``loss.virtual_pose = "interpolated"``): exact for a camera moving at constant
+  velocity without rotation, first-order in the rotation.
+  """
+  e = float(embt)
+  return np.array([[1, 0], [0, 1], [e, 0], [1 - e, 1], [1, e], [0, 1 - e]], np.float32)
 
 
 def _base_term(disp, depth, target, src_prev, src_next, pose_prev, pose_next, mask, key, *,
@@ -358,7 +382,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
                    nets: Networks, lamda: float = 0.2, use_affine: bool = True,
                    smoothness_weight: float = 1e-3, virtual_targets: bool = True,
-                   multi_frame: bool = True, train: bool = True, data_shards: int = 1):
+                   multi_frame: bool = True, virtual_pose: str = "network", train: bool = True,
+                   data_shards: int = 1):
   """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
 
   Repeated network calls are stacked on a leading "call" axis and vmapped (see
@@ -385,6 +410,11 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       ablation; needs ``use_affine`` off, as SADC compares with the multi-frame
       depth). Terms left out are still computed and reported, with no
       gradient; the networks run as in the full objective.
+    virtual_pose: ``"network"`` (official): the virtual targets' four poses
+      are pose-network calls on (−1, nt), (nt, +1), (−1, pt), (pt, +1);
+      ``"interpolated"`` (not official): only the real pairs (−1, 0) and
+      (0, +1) are called, and the virtual targets' poses are their fractions
+      under constant velocity (``virtual_pose_mix``).
     train: BatchNorm on batch statistics (updating the running ones).
     data_shards: the number of devices the batch axis is sharded over; the
       networks then run data-parallel (``map_calls``).
@@ -413,12 +443,18 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   n_t, p_t = (vfi["pred"][i] for i in _call_index(VFI_CALLS, ("n_t", "p_t")))
   by_target = jnp.array(_call_index(VFI_CALLS, MF_FLOWS))  # VFI call of each target
 
-  # 2. Poses, 6 calls, the earlier frame first; backward pairs are inverted.
-  firsts = stack(a_m1, a_0, c_m1, n_t, c_m1, p_t)
-  seconds = stack(a_0, a_1, n_t, c_1, p_t, c_1)
+  # 2. Poses, 6 calls, the earlier frame first; backward pairs are inverted
+  #    (or 2 calls on the real pairs, and the virtual targets' poses from them).
+  if virtual_pose not in VIRTUAL_POSES:
+    raise ValueError(f"virtual_pose must be one of {VIRTUAL_POSES}, got {virtual_pose!r}")
+  if virtual_pose == "network":
+    firsts, seconds = stack(a_m1, a_0, c_m1, n_t, c_m1, p_t), stack(a_0, a_1, n_t, c_1, p_t, c_1)
+    mix = None
+  else:
+    firsts, seconds, mix = stack(a_m1, a_0), stack(a_0, a_1), virtual_pose_mix()
   # t_prev: T_t→−1 and t_next: T_t→+1 for t = 0, nt, pt.
   t_prev, t_next, pose_stats = _pose_transforms(nets, params, batch_stats, firsts, seconds,
-                                                train=train, data_shards=data_shards)
+                                                train=train, data_shards=data_shards, mix=mix)
 
   # 3. The shared encoder, 8 calls (ENCODER_CALLS).
   frame_of = {"a0": a_0, "n_t": n_t, "p_t": p_t, "a-1": a_m1, "a+1": a_1}

@@ -225,10 +225,14 @@ def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
   """``train_step``'s keyword arguments of the objective, from ``config.loss``."""
   mono_vifi.loss_selection(config.loss.virtual_targets, config.loss.multi_frame,
                            config.loss.use_affine)  # refuses a combination that does not exist
+  if config.loss.virtual_pose not in mono_vifi.VIRTUAL_POSES:
+    raise ValueError(f"config.loss.virtual_pose must be one of {mono_vifi.VIRTUAL_POSES}, got "
+                     f"{config.loss.virtual_pose!r}")
   return {"lamda": config.loss.lamda, "use_affine": config.loss.use_affine,
           "smoothness_weight": config.loss.smoothness_weight,
           "objective_options": {"virtual_targets": config.loss.virtual_targets,
-                                "multi_frame": config.loss.multi_frame}}
+                                "multi_frame": config.loss.multi_frame,
+                                "virtual_pose": config.loss.virtual_pose}}
 
 
 # ---------------------------------------------------------------------------

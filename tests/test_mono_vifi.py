@@ -424,6 +424,46 @@ def test_bfloat16_compute_keeps_float32_losses():
     np.testing.assert_allclose(float(terms16[k]), float(terms32[k]), rtol=1e-1, atol=1e-4)
 
 
+def test_interpolated_virtual_poses_are_fractions_of_the_real_pairs(inputs, eval_no_affine):
+  """``virtual_pose="interpolated"``: two pose calls on the real pairs; the virtual targets'
+  poses are their constant-velocity fractions; target t's terms are unchanged."""
+  e = mono_vifi.EMBT
+  np.testing.assert_array_equal(mono_vifi.virtual_pose_mix(0.5), [[1, 0], [0, 1], [0.5, 0],
+                                                                  [0.5, 1], [1, 0.5], [0, 0.5]])
+  params, stats, _, batch, _ = inputs
+  nets = sf.nets()
+  a = jnp.asarray(batch["frames_aug"], jnp.float32)
+
+  def motion(x0, x1):  # the decoder's (axis-angle, translation) of one pair, [B, 3] each
+    f = nets.pose_encoder.apply({"params": params["pose_encoder"],
+                                 "batch_stats": stats["pose_encoder"]},
+                                jnp.concatenate([x0, x1], -1), train=False)
+    aa, t = nets.pose.apply({"params": params["pose"]}, f)
+    return aa[:, 0], t[:, 0]
+
+  (aa_b, t_b), (aa_f, t_f) = motion(a[:, 0], a[:, 1]), motion(a[:, 1], a[:, 2])
+  make = geometry.transformation_from_parameters
+  want_prev = [make(aa_b, t_b, True), make(e * aa_b, e * t_b, True),
+               make(aa_b + e * aa_f, t_b + e * t_f, True)]
+  want_next = [make(aa_f, t_f), make((1 - e) * aa_b + aa_f, (1 - e) * t_b + t_f),
+               make((1 - e) * aa_f, (1 - e) * t_f)]
+  t_prev, t_next, _ = mono_vifi._pose_transforms(  # pylint: disable=protected-access
+      nets, params, stats, jnp.stack([a[:, 0], a[:, 1]]), jnp.stack([a[:, 1], a[:, 2]]),
+      train=False, mix=mono_vifi.virtual_pose_mix())
+  np.testing.assert_allclose(t_prev, jnp.stack(want_prev), atol=1e-6)
+  np.testing.assert_allclose(t_next, jnp.stack(want_next), atol=1e-6)
+
+  fn = jax.jit(functools.partial(mono_vifi.compute_losses, nets=nets, use_affine=False,
+                                 train=False, virtual_pose="interpolated"))
+  _, (_, terms, _) = sf.to_numpy(fn(*inputs))
+  (_, (_, network, _)), _, _ = eval_no_affine
+  for name in ("base/sf_0", "base/mf_0"):  # the real target's poses are the same calls
+    assert sf.rel_err(terms[name], network[name]) <= TERM_TOL, name
+  assert sf.rel_err(terms["base/sf_nt"], network["base/sf_nt"]) > 1e-4
+  with pytest.raises(ValueError, match="virtual_pose must be one of"):
+    mono_vifi.compute_losses(*inputs, nets=nets, use_affine=False, virtual_pose="exact")
+
+
 @functools.lru_cache(maxsize=None)
 def _forward_without_affine():
   """``compute_losses`` on the fixtures' batch (no affine branch), jitted once per process."""
