@@ -274,3 +274,13 @@ def test_each_phase_reads_the_triplets_of_its_strides():
   c.phases.warmup.strides = (0, 1)
   with pytest.raises(ValueError, match="phases.warmup.strides"):
     trainer.phases(c)
+
+
+def test_loss_options_pass_the_virtual_pose_and_refuse_an_unknown_one():
+  c = synthetic_demo.get_config()
+  assert trainer.loss_options(c)["objective_options"]["virtual_pose"] == "network"  # official
+  c.loss.virtual_pose = "interpolated"
+  assert trainer.loss_options(c)["objective_options"]["virtual_pose"] == "interpolated"
+  c.loss.virtual_pose = "exact"
+  with pytest.raises(ValueError, match="config.loss.virtual_pose must be one of"):
+    trainer.loss_options(c)
