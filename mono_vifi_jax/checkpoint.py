@@ -74,6 +74,11 @@ RESUME_OVERRIDES = ("optim.total_steps", "optim.num_epochs", "log_every", "check
                     "evals.every_epochs", "evals.every_steps", "evals.num_vis", "evals.benchmarks",
                     "data.num_workers", "keep_checkpoints", "optim.lr", "phases.*.lr", "seed")
 HISTORY_FILE = "config_history.jsonl"
+# Fields added to the config after workdirs were written without them, each with the
+# value (as JSON) that computes what those runs computed: a saved config that lacks
+# one resumes when the current config holds that value.
+ADDED_FIELDS = {"phases.*.strides": [1], "model.init_pose_keep_kernel": False,
+                "loss.virtual_pose": "network"}
 
 
 def _portable(value: Any, workdir: str) -> Any:
@@ -110,7 +115,8 @@ def config_changes(workdir: str, config_dict: Mapping[str, Any],
   """Checks ``config_dict`` against the workdir's ``config.json`` without writing anything.
 
   Paths inside ``root`` are compared relative to it, so a moved workdir still
-  resumes.
+  resumes, and a field of ``ADDED_FIELDS`` that the saved config lacks is no
+  change while it holds the value of the runs made before it existed.
 
   Args:
     workdir: the run directory.
@@ -133,7 +139,10 @@ def config_changes(workdir: str, config_dict: Mapping[str, Any],
     saved = json.load(f)
   saved = _flat(saved)
   current = _flat(_as_saved(config_dict, root or workdir))
-  changed = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+  added = lambda k: k not in saved and any(
+      fnmatch.fnmatchcase(k, p) and current[k] == v for p, v in ADDED_FIELDS.items())
+  changed = sorted(k for k in set(saved) | set(current)
+                   if saved.get(k) != current.get(k) and not added(k))
   refused = [k for k in changed if not any(fnmatch.fnmatchcase(k, p) for p in may_differ)]
   if refused:
     details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in refused)

@@ -163,6 +163,21 @@ def test_resume_refuses_a_different_config(tmp_path):
     assert json.load(f) == config(32, 5, lr=1e-3)  # the refused configs wrote nothing
 
 
+def test_a_workdir_older_than_a_field_resumes_while_it_holds_the_old_value(tmp_path):
+  old = {"loss": {"lamda": 0.2}, "phases": {"warmup": {"start": 0}, "main": {"start": 4}}}
+  ckpt_lib.save_config(str(tmp_path), old)
+  same = {"loss": {"lamda": 0.2, "virtual_pose": "network"},
+          "model": {"init_pose_keep_kernel": False},
+          "phases": {"warmup": {"start": 0, "strides": (1,)}, "main": {"start": 4, "strides": [1]}}}
+  assert ckpt_lib.config_changes(str(tmp_path), same) == {}
+  with pytest.raises(ValueError, match=r"loss\.virtual_pose: None -> 'interpolated'"):
+    ckpt_lib.config_changes(str(tmp_path), {**same, "loss": {"lamda": 0.2,
+                                                             "virtual_pose": "interpolated"}})
+  with pytest.raises(ValueError, match=r"phases\.main\.strides: None -> \[1, 2\]"):
+    ckpt_lib.config_changes(str(tmp_path), {**same, "phases": {
+        "warmup": {"start": 0}, "main": {"start": 4, "strides": (1, 2)}}})
+
+
 def test_resume_overrides_are_recorded_and_paths_are_relative(tmp_path):
   """lr and seed may change on resume (the NaN stop's advice), each change recorded;
   paths inside the workdir are stored relative to it, so a moved workdir resumes."""
