@@ -402,12 +402,12 @@ def with_strides(split: FrameSplit, strides: Sequence[int]) -> FrameSplit:
     rows = []
     for c in trip[:, 1].tolist():
       p, n = c, c
-      for _ in range(s - 1):
+      for _ in range(s):  # s steps along the triplets to each side
         p, n = prev.get(p), nxt.get(n)
         if p is None or n is None:
           break
-      if p is not None and n is not None and p in prev and n in nxt:
-        rows.append((prev[p], c, nxt[n]))
+      else:
+        rows.append((p, c, n))
     if not rows:
       raise DataError(split.name, f"no triplet spans {s} frames to each side",
                       "Use smaller strides or longer sequences")
