@@ -85,6 +85,8 @@ FIELD_HELP = {
     "loss.virtual_pose": "network (official): the virtual targets' poses from pose-network "
                          "calls; interpolated (not official): from the real pairs' under "
                          "constant velocity",
+    "loss.sadc_mask": "official: SADC over valid_mask_cons; interior (not official): without "
+                      "the pixels whose restored depth is blended with the zero fill",
 
     "phases": "the run's stages by name, each {start, objective, lr, lr_scales, init, strides}, "
               "in the order of their start steps (mono_vifi_jax/trainer.py, Phase)",
@@ -180,6 +182,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.virtual_targets = True
   c.loss.multi_frame = True
   c.loss.virtual_pose = "network"  # official; "interpolated": not official
+  c.loss.sadc_mask = "official"  # "interior": not official
 
   # The official run is one phase: the Mono-ViFI objective at optim.lr throughout.
   c.phases = ml_collections.ConfigDict({"main": phase("mono_vifi")})

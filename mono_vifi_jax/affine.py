@@ -106,6 +106,34 @@ def restore_depth(depth_a: Array, angle_deg: Array, box: Array, ratio: Array) ->
   return rotated * jnp.asarray(ratio, rotated.dtype).reshape(-1, 1, 1, 1)
 
 
+def interior_mask(mask_cons: Array, mask_rec: Array, angle_deg: Array, box: Array,
+                  tol: float = 1e-3) -> Array:
+  """``mask_cons`` without the pixels whose restored depth is blended with the zero fill.
+
+  Not official (``loss.sadc_mask="interior"``, docs/conventions.md §11). The
+  official ``valid_mask_cons`` counts every pixel that the restoration touches
+  (Gotcha G17): along the pasted box's edges and the augmented view's rotated-in
+  corners, the restored depth is a bilinear blend of the view's depth with
+  zeros (weights down to ~0.002), so ``ln(restored)`` there is far below the
+  depth it is compared with. This mask restores ``valid_mask_rec`` the way the
+  depth is restored (``restore_depth`` with ratio 1) and keeps the pixels of
+  ``mask_cons`` where that weight is at least ``1 − tol``: the restored depth
+  there is made of valid view pixels only.
+
+  Args:
+    mask_cons: ``[B, H, W, 1]`` ``valid_mask_cons``.
+    mask_rec: ``[B, H, W, 1]`` ``valid_mask_rec`` of the augmented view.
+    angle_deg, box: as in ``restore_depth``.
+    tol: the blend weight below 1 that is still counted as interior.
+
+  Returns:
+    ``[B, H, W, 1]`` float32 in {0, 1}, inside ``mask_cons``.
+  """
+  ones = jnp.ones(mask_rec.shape[:1], jnp.float32)
+  weight = restore_depth(jnp.asarray(mask_rec, jnp.float32), angle_deg, box, ones)
+  return jnp.asarray(mask_cons, jnp.float32) * (weight >= 1.0 - tol).astype(jnp.float32)
+
+
 def sadc_loss(depth_a: Array, depth_sf: Array, depth_mf: Array, mask_cons: Array,
               angle_deg: Array, box: Array, ratio: Array,
               si_log_fn: Optional[Callable[..., Array]] = None) -> Array:

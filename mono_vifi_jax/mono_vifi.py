@@ -353,6 +353,7 @@ def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds
 
 
 VIRTUAL_POSES = ("network", "interpolated")
+SADC_MASKS = ("official", "interior")
 
 
 def virtual_pose_mix(embt: float = EMBT) -> np.ndarray:
@@ -382,8 +383,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
                    nets: Networks, lamda: float = 0.2, use_affine: bool = True,
                    smoothness_weight: float = 1e-3, virtual_targets: bool = True,
-                   multi_frame: bool = True, virtual_pose: str = "network", train: bool = True,
-                   data_shards: int = 1):
+                   multi_frame: bool = True, virtual_pose: str = "network",
+                   sadc_mask: str = "official", train: bool = True, data_shards: int = 1):
   """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
 
   Repeated network calls are stacked on a leading "call" axis and vmapped (see
@@ -415,6 +416,9 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       ``"interpolated"`` (not official): only the real pairs (−1, 0) and
       (0, +1) are called, and the virtual targets' poses are their fractions
       under constant velocity (``virtual_pose_mix``).
+    sadc_mask: ``"official"``: SADC over ``valid_mask_cons``; ``"interior"``
+      (not official): over its pixels whose restored depth is not blended with
+      the zero fill (``affine.interior_mask``).
     train: BatchNorm on batch statistics (updating the running ones).
     data_shards: the number of devices the batch axis is sharded over; the
       networks then run data-parallel (``map_calls``).
@@ -447,6 +451,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   #    (or 2 calls on the real pairs, and the virtual targets' poses from them).
   if virtual_pose not in VIRTUAL_POSES:
     raise ValueError(f"virtual_pose must be one of {VIRTUAL_POSES}, got {virtual_pose!r}")
+  if sadc_mask not in SADC_MASKS:
+    raise ValueError(f"sadc_mask must be one of {SADC_MASKS}, got {sadc_mask!r}")
   if virtual_pose == "network":
     firsts, seconds = stack(a_m1, a_0, c_m1, n_t, c_m1, p_t), stack(a_0, a_1, n_t, c_1, p_t, c_1)
     mix = None
@@ -534,8 +540,11 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   for i, x in enumerate(TARGETS):
     terms[f"svdc/{x}"] = svdc[i]
   if use_affine:
+    mask_cons = batch["valid_mask_cons"]
+    if sadc_mask == "interior":
+      mask_cons = affine.interior_mask(mask_cons, batch["valid_mask_rec"], angle, box)
     sadc = jax.vmap(lambda da, ds, dm: affine.sadc_loss(
-        da, ds, dm, batch["valid_mask_cons"], angle, box, ratio, losses.si_log_loss))(
+        da, ds, dm, mask_cons, angle, box, ratio, losses.si_log_loss))(
             depth_sf[3:], depth_sf[:3], depth_mf)
     loss_dc = loss_dc + jnp.sum(pick(sadc, [f"sadc_{x}" for x in TARGETS]))
     for i, x in enumerate(TARGETS):

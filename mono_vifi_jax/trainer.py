@@ -228,11 +228,15 @@ def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
   if config.loss.virtual_pose not in mono_vifi.VIRTUAL_POSES:
     raise ValueError(f"config.loss.virtual_pose must be one of {mono_vifi.VIRTUAL_POSES}, got "
                      f"{config.loss.virtual_pose!r}")
+  if config.loss.sadc_mask not in mono_vifi.SADC_MASKS:
+    raise ValueError(f"config.loss.sadc_mask must be one of {mono_vifi.SADC_MASKS}, got "
+                     f"{config.loss.sadc_mask!r}")
   return {"lamda": config.loss.lamda, "use_affine": config.loss.use_affine,
           "smoothness_weight": config.loss.smoothness_weight,
           "objective_options": {"virtual_targets": config.loss.virtual_targets,
                                 "multi_frame": config.loss.multi_frame,
-                                "virtual_pose": config.loss.virtual_pose}}
+                                "virtual_pose": config.loss.virtual_pose,
+                                "sadc_mask": config.loss.sadc_mask}}
 
 
 # ---------------------------------------------------------------------------

@@ -452,6 +452,29 @@ def test_sadc_loss_default_uses_project_si_log(rng):
   assert callable(losses.si_log_loss)
 
 
+def test_interior_mask_drops_the_pixels_blended_with_the_zero_fill():
+  """A view whose depth is exactly the original's divided by the ratio: over the interior
+  mask SADC is zero up to rounding; over valid_mask_cons the blended rim makes it large."""
+  p = _params(53, batch=4)
+  p["angle"][0] = 0.0  # no rotation: the only blend is the pasted box's resize
+  mask_rec = affine_params.valid_mask_rec(p["angle"], p["w0"], p["h0"], p["wr"], p["hr"], H, W)
+  cons = affine_params.valid_mask_cons(mask_rec, p["angle"], p["box"])
+  angle, ratio, box = p["angle"].astype(np.float32), p["ratio"].astype(np.float32), p["box"]
+  interior = np.asarray(jax.jit(affine.interior_mask)(cons, mask_rec, angle, box))
+  assert set(np.unique(interior)) <= {0.0, 1.0}
+  assert np.all(interior <= cons)  # inside valid_mask_cons
+  # The rim is a small part of the mask, and where the weight is 1 the pixel stays.
+  weight = np.asarray(affine.restore_depth(mask_rec, angle, box, np.ones(4, np.float32)))
+  np.testing.assert_array_equal(interior, cons * (weight >= 1 - 1e-3))
+  assert 0.0 < 1 - interior.sum() / cons.sum() < 0.5
+  depth = np.full((4, H, W, 1), 12.0, np.float32)
+  view = depth / ratio[:, None, None, None]  # what a consistent network predicts in the view
+  def sadc(mask):
+    return float(affine.sadc_loss(view, depth, depth, mask, angle, box, ratio))
+  assert sadc(interior) < 1e-9
+  assert sadc(cons) > 0.01
+
+
 def test_rectified_pose_explains_the_affine_view_of_the_synthetic_world():
   """End to end on rendered frames: the affine views made as the data pipeline makes
   them, the affine view's depth ``Z/ratio``, and the world's true motion rectified by

@@ -464,6 +464,24 @@ def test_interpolated_virtual_poses_are_fractions_of_the_real_pairs(inputs, eval
     mono_vifi.compute_losses(*inputs, nets=nets, use_affine=False, virtual_pose="exact")
 
 
+def test_interior_sadc_mask_changes_the_sadc_terms_only(inputs, ours_train):
+  """``sadc_mask="interior"``: SADC over ``affine.interior_mask``; every other term is the
+  official objective's."""
+  fn = jax.jit(functools.partial(mono_vifi.compute_losses, nets=sf.nets(), train=True,
+                                 sadc_mask="interior"))
+  loss, (_, terms, _) = sf.to_numpy(fn(*inputs))
+  official = ours_train[2]
+  for name, value in official.items():
+    if name.startswith("sadc/") or name in ("loss", "loss_dc"):
+      continue
+    assert sf.rel_err(terms[name], value) <= TERM_TOL, name
+  for x in mono_vifi.TARGETS:
+    assert sf.rel_err(terms[f"sadc/{x}"], official[f"sadc/{x}"]) > 1e-3, x
+  np.testing.assert_allclose(loss, terms["loss_base"] + 0.2 * terms["loss_dc"], rtol=1e-6)
+  with pytest.raises(ValueError, match="sadc_mask must be one of"):
+    mono_vifi.compute_losses(*inputs, nets=sf.nets(), sadc_mask="strict")
+
+
 @functools.lru_cache(maxsize=None)
 def _forward_without_affine():
   """``compute_losses`` on the fixtures' batch (no affine branch), jitted once per process."""

@@ -291,6 +291,16 @@ def test_each_phase_reads_the_triplets_of_its_strides():
     trainer.phases(c)
 
 
+def test_loss_options_pass_the_sadc_mask_and_refuse_an_unknown_one():
+  c = synthetic_demo.get_config()
+  assert trainer.loss_options(c)["objective_options"]["sadc_mask"] == "official"
+  c.loss.sadc_mask = "interior"
+  assert trainer.loss_options(c)["objective_options"]["sadc_mask"] == "interior"
+  c.loss.sadc_mask = "strict"
+  with pytest.raises(ValueError, match="config.loss.sadc_mask must be one of"):
+    trainer.loss_options(c)
+
+
 def test_loss_options_pass_the_virtual_pose_and_refuse_an_unknown_one():
   c = synthetic_demo.get_config()
   assert trainer.loss_options(c)["objective_options"]["virtual_pose"] == "network"  # official
