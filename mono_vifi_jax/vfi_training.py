@@ -232,8 +232,10 @@ def init_params(size: str, seed: int) -> Any:
 
   def build():
     model = ifrnet.IFRNet(size)
-    x = jnp.zeros((1, 16, 32, 3), jnp.float32)
-    t = jnp.full((1, 1, 1, 1), EMBT, jnp.float32)
+    # numpy, not jnp: a first call under a trace (jax.eval_shape of a train state) would
+    # otherwise leave that trace's tracers in the cached function.
+    x = np.zeros((1, 16, 32, 3), np.float32)
+    t = np.full((1, 1, 1, 1), EMBT, np.float32)
     return xla_options.jit(lambda key: model.init(key, x, x, t)["params"])
 
   return training.cached(("vfi_init", size), build)(jax.random.key(int(seed), impl="rbg"))

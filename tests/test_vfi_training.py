@@ -201,6 +201,16 @@ def test_batches_are_deterministic_and_shard_consistently(rng):
 # ----------------------------------------------------------------------------- initialisation
 
 
+def test_init_params_first_asked_for_under_a_trace_serves_later_calls(monkeypatch):
+  """The cached init function built inside ``jax.eval_shape`` holds no tracer of that trace."""
+  monkeypatch.setattr(training, "_CACHE", {})  # the build happens here, under the trace
+  shapes = jax.eval_shape(lambda: vt.init_params("small", 0))
+  params = vt.init_params("small", 0)  # a later concrete call of the same cached function
+  jax.tree_util.tree_map(lambda a, b: np.testing.assert_equal((a.shape, a.dtype), (b.shape, b.dtype)),
+                         shapes, params)
+  assert np.isfinite(np.asarray(jax.tree_util.tree_leaves(params)[0])).all()
+
+
 def test_init_from_pth_and_pretrained_dir(tmp_path):
   params = vt.init_params("small", 3)
   state_dict = {k: torch.from_numpy(np.ascontiguousarray(v))
