@@ -87,6 +87,9 @@ FIELD_HELP = {
                          "constant velocity",
     "loss.sadc_mask": "official: SADC over valid_mask_cons; interior (not official): without "
                       "the pixels whose restored depth is blended with the zero fill",
+    "loss.virtual_frames": "teacher (official): the virtual targets t-1/2, t+1/2 are the "
+                           "interpolator's; exact (not official; the synthetic world): the "
+                           "world's own frames there, rendered for each sample",
 
     "phases": "the run's stages by name, each {start, objective, lr, lr_scales, init, strides}, "
               "in the order of their start steps (mono_vifi_jax/trainer.py, Phase)",
@@ -183,6 +186,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.multi_frame = True
   c.loss.virtual_pose = "network"  # official; "interpolated": not official
   c.loss.sadc_mask = "official"  # "interior": not official
+  c.loss.virtual_frames = "teacher"  # "exact": not official (synthetic only)
 
   # The official run is one phase: the Mono-ViFI objective at optim.lr throughout.
   c.phases = ml_collections.ConfigDict({"main": phase("mono_vifi")})

@@ -85,6 +85,9 @@ def warmup_config(config, warmup_steps: int):
     raise ValueError("the ablation needs a config with a 'warmup' and a 'main' phase (a "
                      "from-scratch recipe, configs/common.py from_scratch)")
   c.phases.main.start = warmup_steps
+  # The monocular objective reads no virtual frame: one warm-up serves either source
+  # (and renders none).
+  c.loss.virtual_frames = "teacher"
   c.optim.total_steps = warmup_steps
   c.checkpoint_every = warmup_steps
   c.evals.every_epochs = 1_000_000  # scored once, at the end
@@ -97,6 +100,8 @@ def arm_config(config, arm: str, warmup_steps: int, arm_steps: int, teacher_weig
   c = warmup_config(config, warmup_steps)
   c.name = f"{config.name}_ablation_{arm}"
   c.phases.main.objective = objective
+  if objective == "mono_vifi":
+    c.loss.virtual_frames = config.loss.virtual_frames
   if objective != "mono_vifi":
     c.phases.main.init = ""  # the multi-frame model is not trained
   for k, v in loss.items():

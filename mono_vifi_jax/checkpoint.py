@@ -78,7 +78,8 @@ HISTORY_FILE = "config_history.jsonl"
 # value (as JSON) that computes what those runs computed: a saved config that lacks
 # one resumes when the current config holds that value.
 ADDED_FIELDS = {"phases.*.strides": [1], "model.init_pose_keep_kernel": False,
-                "loss.virtual_pose": "network", "loss.sadc_mask": "official"}
+                "loss.virtual_pose": "network", "loss.sadc_mask": "official",
+                "loss.virtual_frames": "teacher"}
 
 
 def _portable(value: Any, workdir: str) -> Any:

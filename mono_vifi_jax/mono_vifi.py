@@ -22,6 +22,7 @@ key                    shape, dtype          meaning
 ``box``                [B, 4] i32            (x0, y0, w, h) of the crop at H×W
 ``valid_mask_rec``     [B, H, W, 1] f32      valid pixels of the affine view
 ``valid_mask_cons``    [B, H, W, 1] f32      valid pixels of the restored depth
+``frames_virtual``     [B, 2, H, W, 3] f32   exact t−½, t+½ (``virtual_frames="exact"`` only)
 =====================  ====================  ==========================================
 
 Depth convention: networks output a sigmoid *disparity* ``disp`` in (0, 1);
@@ -52,7 +53,7 @@ WITH_BATCH_STATS = ("encoder", "pose_encoder")
 EMBT = ifrnet.EMBT  # time of the interpolated frame between its two neighbours
 # The batch entries the objectives read (the table of the module docstring).
 BATCH_KEYS = ("frames", "frames_aug", "frames_affine", "frame_affine_aug", "K", "inv_K", "Rc",
-              "ratio", "angle", "box", "valid_mask_rec", "valid_mask_cons")
+              "ratio", "angle", "box", "valid_mask_rec", "valid_mask_cons", "frames_virtual")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -354,6 +355,7 @@ def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds
 
 VIRTUAL_POSES = ("network", "interpolated")
 SADC_MASKS = ("official", "interior")
+VIRTUAL_FRAMES = ("teacher", "exact")
 
 
 def virtual_pose_mix(embt: float = EMBT) -> np.ndarray:
@@ -384,7 +386,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    nets: Networks, lamda: float = 0.2, use_affine: bool = True,
                    smoothness_weight: float = 1e-3, virtual_targets: bool = True,
                    multi_frame: bool = True, virtual_pose: str = "network",
-                   sadc_mask: str = "official", train: bool = True, data_shards: int = 1):
+                   sadc_mask: str = "official", virtual_frames: str = "teacher",
+                   train: bool = True, data_shards: int = 1):
   """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
 
   Repeated network calls are stacked on a leading "call" axis and vmapped (see
@@ -419,6 +422,10 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     sadc_mask: ``"official"``: SADC over ``valid_mask_cons``; ``"interior"``
       (not official): over its pixels whose restored depth is not blended with
       the zero fill (``affine.interior_mask``).
+    virtual_frames: ``"teacher"`` (official): the virtual targets n_t and p_t
+      are the frozen interpolator's; ``"exact"`` (not official; the synthetic
+      world): they are the batch's ``frames_virtual``, the frames a perfect
+      teacher would give. The interpolator still gives the fusion's flows and mask.
     train: BatchNorm on batch statistics (updating the running ones).
     data_shards: the number of devices the batch axis is sharded over; the
       networks then run data-parallel (``map_calls``).
@@ -444,7 +451,16 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       lambda x0, x1: nets.vfi.apply(vfi_variables, x0, x1, embt[:x0.shape[0]]),
       jnp.stack([plain[pair[0]] for _, pair in VFI_CALLS]),
       jnp.stack([plain[pair[1]] for _, pair in VFI_CALLS]), data_shards=data_shards))
-  n_t, p_t = (vfi["pred"][i] for i in _call_index(VFI_CALLS, ("n_t", "p_t")))
+  if virtual_frames not in VIRTUAL_FRAMES:
+    raise ValueError(f"virtual_frames must be one of {VIRTUAL_FRAMES}, got {virtual_frames!r}")
+  if virtual_frames == "exact":
+    if "frames_virtual" not in batch:
+      raise ValueError("virtual_frames='exact' needs the batch's frames_virtual (a pipeline "
+                       "made with a virtual-frame source, data.batching.TrainPipeline)")
+    v = batch["frames_virtual"].astype(jnp.float32)
+    n_t, p_t = v[:, 0], v[:, 1]
+  else:
+    n_t, p_t = (vfi["pred"][i] for i in _call_index(VFI_CALLS, ("n_t", "p_t")))
   by_target = jnp.array(_call_index(VFI_CALLS, MF_FLOWS))  # VFI call of each target
 
   # 2. Poses, 6 calls, the earlier frame first; backward pairs are inverted

@@ -46,6 +46,20 @@ def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
   return frame_store.open_split(ds.store_dir, split)
 
 
+def virtual_frame_source(config: ml_collections.ConfigDict, split: frame_store.FrameSplit):
+  """The source of the batches' exact ``frames_virtual`` when ``config.loss.virtual_frames``
+  is ``"exact"`` (the built-in synthetic world only; not official), else None."""
+  if config.loss.virtual_frames != "exact":
+    return None
+  if config.data.name != "synthetic":
+    raise ValueError(f"config.loss.virtual_frames='exact' needs the built-in synthetic world, not "
+                     f"data.name={config.data.name!r}: a video holds no frame between two frames")
+  from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
+  source = synthetic_tfds.VirtualFrames(config.data.synthetic_family)
+  source.check(frame_store.read_frame(split, 0))
+  return source
+
+
 # ---------------------------------------------------------------------------
 # Networks and the frozen teacher
 # ---------------------------------------------------------------------------
@@ -231,12 +245,16 @@ def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
   if config.loss.sadc_mask not in mono_vifi.SADC_MASKS:
     raise ValueError(f"config.loss.sadc_mask must be one of {mono_vifi.SADC_MASKS}, got "
                      f"{config.loss.sadc_mask!r}")
+  if config.loss.virtual_frames not in mono_vifi.VIRTUAL_FRAMES:
+    raise ValueError(f"config.loss.virtual_frames must be one of {mono_vifi.VIRTUAL_FRAMES}, "
+                     f"got {config.loss.virtual_frames!r}")
   return {"lamda": config.loss.lamda, "use_affine": config.loss.use_affine,
           "smoothness_weight": config.loss.smoothness_weight,
           "objective_options": {"virtual_targets": config.loss.virtual_targets,
                                 "multi_frame": config.loss.multi_frame,
                                 "virtual_pose": config.loss.virtual_pose,
-                                "sadc_mask": config.loss.sadc_mask}}
+                                "sadc_mask": config.loss.sadc_mask,
+                                "virtual_frames": config.loss.virtual_frames}}
 
 
 # ---------------------------------------------------------------------------
@@ -264,6 +282,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   # Data.
   split = open_dataset(config, workdir, config.data.train_split)
   run_phases = phases(config)
+  between = virtual_frame_source(config, split)
   # One pipeline per set of triplet strides; stride 1's sets the epoch length.
   pipes = {}
   for strides in [(1,)] + [p.strides for p in run_phases]:
@@ -278,6 +297,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
           process_count=jax.process_count(),
           use_affine=config.loss.use_affine,
           shared_color_jitter=config.data.shared_color_jitter,
+          virtual_frames=between,
           num_workers=config.data.num_workers or None)
   steps_per_epoch = pipes[(1,)].steps_per_epoch
   total_steps = (config.optim.total_steps if config.optim.total_steps > 0 else

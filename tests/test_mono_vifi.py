@@ -482,6 +482,33 @@ def test_interior_sadc_mask_changes_the_sadc_terms_only(inputs, ours_train):
     mono_vifi.compute_losses(*inputs, nets=sf.nets(), sadc_mask="strict")
 
 
+def test_exact_virtual_frames_replace_the_teachers(inputs, eval_no_affine):
+  """``virtual_frames="exact"``: the virtual targets are the batch's ``frames_virtual``.
+  Given the teacher's own frames it computes the official terms; given others, only the
+  virtual targets' terms move."""
+  params, stats, vfi, batch, key = inputs
+  (_, (_, official, outputs)), _, _ = eval_no_affine
+  fn = jax.jit(functools.partial(mono_vifi.compute_losses, nets=sf.nets(), use_affine=False,
+                                 train=False, virtual_frames="exact"))
+  teachers = dict(batch, frames_virtual=np.stack([outputs["vfi/nt"], outputs["vfi/pt"]], 1))
+  _, (_, terms, out) = sf.to_numpy(fn(params, stats, vfi, teachers, key))
+  _assert_terms(terms, official)
+  frames = np.asarray(batch["frames"], np.float32)
+  others = dict(batch, frames_virtual=frames[:, [0, 2]])
+  _, (_, terms, out) = sf.to_numpy(fn(params, stats, vfi, others, key))
+  np.testing.assert_array_equal(out["vfi/nt"], frames[:, 0])
+  for name in ("base/sf_0", "base/mf_0", "svdc/0"):
+    assert sf.rel_err(terms[name], official[name]) <= TERM_TOL, name
+  for name in ("base/sf_nt", "base/sf_pt", "base/mf_nt", "base/mf_pt"):
+    assert sf.rel_err(terms[name], official[name]) > 1e-4, name
+  with pytest.raises(ValueError, match="needs the batch's frames_virtual"):
+    mono_vifi.compute_losses(params, stats, vfi, batch, key, nets=sf.nets(), use_affine=False,
+                             virtual_frames="exact")
+  with pytest.raises(ValueError, match="virtual_frames must be one of"):
+    mono_vifi.compute_losses(params, stats, vfi, batch, key, nets=sf.nets(), use_affine=False,
+                             virtual_frames="oracle")
+
+
 @functools.lru_cache(maxsize=None)
 def _forward_without_affine():
   """``compute_losses`` on the fixtures' batch (no affine branch), jitted once per process."""

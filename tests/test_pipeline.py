@@ -180,6 +180,23 @@ def test_flip_then_resize(split):
   pytest.fail("no flipped sample")
 
 
+def test_virtual_frames_are_flipped_and_resized_with_the_frames(split):
+  """``frames_virtual`` takes the path of ``frames``: a source that returns the triplet's own
+  outer frames gives ``frames[[0, 2]]``, flipped or not; nothing else changes."""
+  outer = lambda records: [records[0]["image"], records[2]["image"]]
+  flips = set()
+  for t in range(len(split)):
+    plain = samples.train_sample(split, t, seed=1, epoch=0, height=H, width=W)
+    s = samples.train_sample(split, t, seed=1, epoch=0, height=H, width=W, virtual_frames=outer)
+    np.testing.assert_array_equal(s.pop("frames_virtual"), s["frames"][[0, 2]])
+    _equal_batches(s, plain)
+    flips.add(bool(s["flip"]))
+  assert flips == {False, True}
+  with _pipe(split, virtual_frames=outer) as p:
+    b = p.batch(0)
+  assert b["frames_virtual"].shape == (2, 2, H, W, 3)
+
+
 def test_determinism_and_seed(split):
   with _pipe(split) as a, _pipe(split) as b, _pipe(split, seed=8) as c:
     _equal_batches(a.batch(5), b.batch(5))
@@ -348,7 +365,7 @@ def test_a_strided_split_reads_the_frames_two_apart(split):
 
 
 def test_reads_synthetic_store(tmp_path):
-  from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import synthetic, synthetic_tfds  # pylint: disable=import-outside-toplevel
   builder = synthetic_tfds.prepare(str(tmp_path), "tiny")
   sp = frame_store.open_split(builder.data_dir, "train")
   ds = builder.as_data_source("train")
@@ -365,6 +382,22 @@ def test_reads_synthetic_store(tmp_path):
   with _pipe(sp) as p:
     b = p.batch(0)
   assert b["depth"].shape == (2, H, W) and b["frames"].shape == (2, 3, H, W, 3)
+
+  # The exact frames between a triplet's records: the world rendered at the mid times.
+  between = synthetic_tfds.VirtualFrames("city")
+  records = frame_store.read_triplet(sp, 0)
+  seed, idx = int(records[1]["sequence_id"]), int(records[1]["frame_index"])
+  scene = synthetic.make_scene(seed)
+  for got, time in zip(between(records), (idx - 0.5, idx + 0.5)):
+    np.testing.assert_array_equal(got, synthetic.render_frame(scene, time, img_h, img_w)["image"])
+  between.check(records[1])
+  with pytest.raises(DataError, match="not the 'alley' world's frame"):
+    synthetic_tfds.VirtualFrames("alley").check(records[1])
+  other = dict(records[2], sequence_id=np.int64(seed + 1))
+  with pytest.raises(DataError, match="one triplet spans several sequences"):
+    between(records[:2] + [other])
+  with pytest.raises(DataError, match="no sequence_id / frame_index"):
+    between(frame_store.read_triplet(_memory_split(), 0))
 
 
 # -- bad input ------------------------------------------------------------------

@@ -291,6 +291,20 @@ def test_each_phase_reads_the_triplets_of_its_strides():
     trainer.phases(c)
 
 
+def test_loss_options_pass_the_virtual_frames_and_refuse_an_unknown_one():
+  c = synthetic_demo.get_config()
+  assert trainer.loss_options(c)["objective_options"]["virtual_frames"] == "teacher"
+  assert trainer.virtual_frame_source(c, None) is None
+  c.loss.virtual_frames = "exact"
+  assert trainer.loss_options(c)["objective_options"]["virtual_frames"] == "exact"
+  c.data.name = "kitti"
+  with pytest.raises(ValueError, match="needs the built-in synthetic world"):
+    trainer.virtual_frame_source(c, None)
+  c.loss.virtual_frames = "oracle"
+  with pytest.raises(ValueError, match="config.loss.virtual_frames must be one of"):
+    trainer.loss_options(c)
+
+
 def test_loss_options_pass_the_sadc_mask_and_refuse_an_unknown_one():
   c = synthetic_demo.get_config()
   assert trainer.loss_options(c)["objective_options"]["sadc_mask"] == "official"

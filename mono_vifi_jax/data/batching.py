@@ -66,6 +66,8 @@ class TrainPipeline:
     use_affine: add the affine view, its parameters, Rc and the masks.
     shared_color_jitter: one ColorJitter draw per sample instead of one per image.
     depth_size: ``"input"`` or ``"native"`` ground truth (when the split has GT).
+    virtual_frames: a ``samples.VirtualFrameSource``: each sample gets its exact
+      ``frames_virtual`` (the synthetic world's; not official).
     num_workers: decoding threads (default: all cores).
     prefetch: batches prepared ahead of the one being consumed.
 
@@ -79,7 +81,9 @@ class TrainPipeline:
   def __init__(self, split: FrameSplit, *, height: int, width: int, global_batch_size: int,
                seed: int = 1234, process_index: int = 0, process_count: int = 1,
                use_affine: bool = True, shared_color_jitter: bool = False,
-               depth_size: str = "input", num_workers: Optional[int] = None, prefetch: int = 2):
+               depth_size: str = "input",
+               virtual_frames: Optional[samples.VirtualFrameSource] = None,
+               num_workers: Optional[int] = None, prefetch: int = 2):
     samples.check_size(height, width)
     self.local_batch_size = _check_sharding(global_batch_size, process_index, process_count)
     check_split(split)
@@ -94,6 +98,7 @@ class TrainPipeline:
     self.use_affine = use_affine
     self.shared_color_jitter = shared_color_jitter
     self.depth_size = depth_size
+    self.virtual_frames = virtual_frames
     self.steps_per_epoch = len(split) // self.global_batch_size
     if self.steps_per_epoch < 1:
       raise DataError(split.name, f"{len(split)} samples, fewer than one global batch of "
@@ -124,7 +129,8 @@ class TrainPipeline:
     return samples.train_sample(self.split, t, seed=self.seed, epoch=epoch, height=self.height,
                                 width=self.width, use_affine=self.use_affine,
                                 shared_color_jitter=self.shared_color_jitter,
-                                depth_size=self.depth_size)
+                                depth_size=self.depth_size,
+                                virtual_frames=self.virtual_frames)
 
   def batch(self, step: int) -> Batch:
     """This host's batch of ``step``, computed synchronously."""

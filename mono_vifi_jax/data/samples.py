@@ -21,6 +21,10 @@ Training samples (``train_sample``, ``sample_from_draws``)
   ``[B, hd, wd]`` at the stored resolution zero-padded to the split's largest
   GT plus ``depth_hw`` int32 ``[B, 2]`` (``depth_size="native"``). Only when the
   split has ground truth.
+* ``frames_virtual``: float32 ``[B, 2, H, W, 3]``, the exact frames halfway
+  between frames −1 and 0 and between 0 and +1 (t − ½ and t + ½), flipped and
+  resized as ``frames``. Only with ``virtual_frames`` (a ``VirtualFrameSource``,
+  e.g. ``synthetic_tfds.VirtualFrames``: a video holds no such frames; not official).
 
 With the affine view (``use_affine``, the default; docs/conventions.md §12, parameters,
 Rc and masks from ``data.affine_params``), also:
@@ -53,7 +57,7 @@ loader's draws (``experiments/parity_data.py`` replays the official loaders').
 """
 
 import dataclasses
-from typing import Dict, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 from PIL import Image
@@ -69,6 +73,9 @@ Sample = Dict[str, np.ndarray]
 # Network input sizes must be multiples of this (5 stride-2 stages).
 SIZE_MULTIPLE = 32
 DEPTH_SIZES = ("input", "native")
+# The records of a triplet (prev, centre, next) -> the two native uint8 [h, w, 3]
+# frames halfway between prev and centre and between centre and next.
+VirtualFrameSource = Callable[[Sequence[Dict[str, np.ndarray]]], List[np.ndarray]]
 
 
 def check_size(height: int, width: int) -> None:
@@ -145,7 +152,8 @@ def draw_sample(rng: np.random.Generator, *, use_affine: bool = True,
 
 def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: int, width: int,
                  use_affine: bool = True, shared_color_jitter: bool = False,
-                 depth_size: str = "input") -> Sample:
+                 depth_size: str = "input",
+                 virtual_frames: Optional[VirtualFrameSource] = None) -> Sample:
   """One augmented training sample (the keys of the module docstring, without B).
 
   Args:
@@ -157,17 +165,20 @@ def train_sample(split: FrameSplit, t: int, *, seed: int, epoch: int, height: in
     shared_color_jitter: one ColorJitter draw for all images of the sample
       instead of the reference's independent draws.
     depth_size: ``"input"`` or ``"native"`` (see the module docstring).
+    virtual_frames: adds ``frames_virtual`` (see the module docstring); draws nothing.
 
   Returns:
     dict of numpy arrays.
   """
   draws = draw_sample(np.random.default_rng([int(seed), int(epoch), int(t)]),
                       use_affine=use_affine, shared_color_jitter=shared_color_jitter)
-  return sample_from_draws(split, t, draws, height=height, width=width, depth_size=depth_size)
+  return sample_from_draws(split, t, draws, height=height, width=width, depth_size=depth_size,
+                           virtual_frames=virtual_frames)
 
 
 def sample_from_draws(split: FrameSplit, t: int, draws: SampleDraws, *, height: int, width: int,
-                      depth_size: str = "input") -> Sample:
+                      depth_size: str = "input",
+                      virtual_frames: Optional[VirtualFrameSource] = None) -> Sample:
   """The training sample of triplet ``t`` made with the given random choices.
 
   ``train_sample`` is this with ``draw_sample``'s draws; given the reference
@@ -181,6 +192,7 @@ def sample_from_draws(split: FrameSplit, t: int, draws: SampleDraws, *, height: 
       ``draws.affine_uniforms`` is not None).
     height, width: network input size.
     depth_size: ``"input"`` or ``"native"`` (see the module docstring).
+    virtual_frames: adds ``frames_virtual`` (see the module docstring).
 
   Returns:
     dict of numpy arrays (the keys of the module docstring, without B).
@@ -197,6 +209,12 @@ def sample_from_draws(split: FrameSplit, t: int, draws: SampleDraws, *, height: 
   if draws.flip:
     natives = [img.transpose(Image.FLIP_LEFT_RIGHT) for img in natives]
   frames = [augment.resize_lanczos(img, width, height) for img in natives]
+  between = None
+  if virtual_frames is not None:
+    between = [Image.fromarray(np.asarray(v)) for v in virtual_frames(exs)]
+    if draws.flip:
+      between = [img.transpose(Image.FLIP_LEFT_RIGHT) for img in between]
+    between = [augment.resize_lanczos(img, width, height) for img in between]
   to_jitter = list(frames)
   if use_affine:
     p = {k: v[0] for k, v in params.items()}
@@ -222,6 +240,8 @@ def sample_from_draws(split: FrameSplit, t: int, draws: SampleDraws, *, height: 
       "color_aug": np.bool_(draws.color_aug),
       "index": np.int32(t),
   }
+  if between is not None:
+    out["frames_virtual"] = np.stack([augment.to_float(f) for f in between])
   if use_affine:
     out["frames_affine"] = np.stack([augment.to_float(v) for v in views])
     out["frame_affine_aug"] = augment.to_float(jittered[3])

@@ -53,6 +53,7 @@ from PIL import Image
 import tensorflow_datasets as tfds
 
 from mono_vifi_jax.data import synthetic
+from mono_vifi_jax.data.errors import DataError
 
 # Test sequences use seeds from here on, disjoint from train seeds.
 TEST_SEED_OFFSET = 1_000_000
@@ -221,3 +222,73 @@ def prepare(workdir: str, config: Union[str, SyntheticConfig] = "tiny",
                               # No network: never look for a prepared copy on GCS.
                               download_config=tfds.download.DownloadConfig(try_download_gcs=False))
   return builder
+
+
+class VirtualFrames:
+  """The exact frames between a triplet's frames, for the records of a store built here.
+
+  A record is ``synthetic.render_frame(make_scene(sequence_id, family), frame_index,
+  h, w)``; the frames at ``(prev + centre) / 2`` and ``(centre + next) / 2`` are
+  rendered the same way. They are what the teacher's virtual frames n_t and p_t
+  stand for (t ∓ ½ at stride 1, t ∓ s/2 at stride s). A ``samples.VirtualFrameSource``
+  (``loss.virtual_frames="exact"``; not official, as a video holds no such frames).
+
+  Args:
+    family: the store's world (a ``synthetic.FAMILIES`` name).
+    cache: keep every frame rendered (~92 kB at 96×320); dict reads and writes are
+      atomic, so the pipeline's worker threads may share it.
+  """
+
+  def __init__(self, family: str = "city", cache: bool = True):
+    self.config = synthetic.family(family)
+    self.family = family
+    self._scenes = {}
+    self._frames = {} if cache else None
+
+  def _scene(self, seed: int):
+    if seed not in self._scenes:
+      self._scenes[seed] = synthetic.make_scene(seed, self.config)
+    return self._scenes[seed]
+
+  def frame(self, seed: int, time: float, height: int, width: int) -> np.ndarray:
+    """uint8 ``[height, width, 3]``: world ``seed`` at frame time ``time``."""
+    key = (int(seed), float(time), int(height), int(width))
+    if self._frames is not None and key in self._frames:
+      return self._frames[key]
+    img = synthetic.render_frame(self._scene(int(seed)), float(time), height, width)["image"]
+    if self._frames is not None:
+      img.setflags(write=False)
+      self._frames[key] = img
+    return img
+
+  def __call__(self, records):
+    """The two native frames between ``records`` (prev, centre, next), uint8 ``[h, w, 3]``.
+
+    Raises:
+      DataError: a record without ``sequence_id`` / ``frame_index``, or records of
+        different sequences.
+    """
+    if any("sequence_id" not in r or "frame_index" not in r for r in records):
+      raise DataError("the triplet's records", "no sequence_id / frame_index, so no frame "
+                      "between them can be rendered", "Train on a store of the built-in "
+                      "synthetic world (data.name=synthetic)")
+    seeds = {int(r["sequence_id"]) for r in records}
+    if len(seeds) != 1:
+      raise DataError(f"sequences {sorted(seeds)}", "one triplet spans several sequences",
+                      "Rebuild the store")
+    seed = seeds.pop()
+    h, w = np.asarray(records[1]["image"]).shape[:2]
+    idx = [float(r["frame_index"]) for r in records]
+    return [self.frame(seed, (idx[0] + idx[1]) / 2, h, w),
+            self.frame(seed, (idx[1] + idx[2]) / 2, h, w)]
+
+  def check(self, record) -> None:
+    """Raises a ``DataError`` unless ``record``'s image is this world's frame at its index."""
+    img = np.asarray(record["image"])
+    again = synthetic.render_frame(self._scene(int(record["sequence_id"])),
+                                   float(record["frame_index"]), *img.shape[:2])["image"]
+    if not np.array_equal(img, again):
+      raise DataError(f"sequence {int(record['sequence_id'])} frame {int(record['frame_index'])}",
+                      f"the stored image is not the {self.family!r} world's frame, so the "
+                      "frames between records would not be exact", "Set data.synthetic_family "
+                      "to the store's world, or rebuild the store")
