@@ -53,6 +53,17 @@ def test_the_warmup_stops_where_the_main_phase_would_start(ablation):
     ablation.warmup_config(bad, 10)
 
 
+def test_exact_virtual_frames_reach_the_mono_vifi_arms_only(ablation):
+  """The warm-up and the monocular arm read no virtual frame: they keep the teacher's (and
+  render none), so one warm-up serves either source."""
+  config = synthetic_demo.get_config()
+  config.loss.virtual_frames = "exact"
+  assert ablation.warmup_config(config, 400).loss.virtual_frames == "teacher"
+  for arm, (_, objective, _) in ablation.ARMS.items():
+    c = ablation.arm_config(config, arm, 400, 300, "/teacher")
+    assert c.loss.virtual_frames == ("exact" if objective == "mono_vifi" else "teacher"), arm
+
+
 def test_the_table_marks_the_parts_and_leaves_out_untrained_multi_frame_models(ablation):
   entry = lambda a: {"metrics": {"abs_rel": a, "sq_rel": 0.1, "rmse": 1.0, "a1": 0.5}}
   summary = lambda a: {"single-frame (trained)": entry(a), "multi-frame (trained)": entry(a / 2),
