@@ -12,7 +12,10 @@ against the exact middle frame (``data.triplets.SyntheticMidframes``,
 teacher's training triplets); gap 1 is what Mono-ViFI asks of it (t ± ½).
 The last column is what flows could give: the two neighbours warped by the
 world's exact flows from the middle frame (``synthetic.render_flow``) and
-averaged, IFRNet's merge with perfect flows and an even mask.
+averaged, IFRNet's merge with perfect flows and an even mask. With ``--taus``
+it also scores the interpolated frame (asked for at ½) against the exact frames
+at ``t + τ·gap``: a frame that holds the scene at time ½ peaks there; a blend of
+the neighbours is as close to every time in between.
 """
 
 import json
@@ -45,6 +48,9 @@ def define_flags(fv: flags.FlagValues) -> None:
   flags.DEFINE_string("render_size", "", "HxW to render at, then resized to the network size as "
                       "a store's frames are for training (e.g. 96x320, the 'small' store the demo "
                       "trains on); empty: render at the network size", flag_values=fv)
+  flags.DEFINE_list("taus", [], "also score the interpolated frame against the exact frames at "
+                    "t + tau * gap for these tau in [0, 1] (e.g. 0,0.25,0.5,0.75,1)",
+                    flag_values=fv)
   flags.DEFINE_integer("batch_size", 8, "batch size", flag_values=fv)
   flags.DEFINE_string("output", None, "write the table here as JSON", flag_values=fv)
 
@@ -84,10 +90,45 @@ def exact_flow_psnr(reader, batch_size: int) -> float:
   return float(np.mean(vfi_training.psnr(np.concatenate(out))))
 
 
+def timing_psnr(params, reader, taus, size: str, batch_size: int):
+  """``(ifrnet, average)``: mean PSNR, one per ``tau``, of IFRNet's frame at ½ and of the
+  neighbours' average against ``reader.frame_at(t, tau)`` (a ``SyntheticMidframes``)."""
+  # pylint: disable=import-outside-toplevel
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from mono_vifi_jax import vfi_training
+  from mono_vifi_jax.data import triplets
+  from mono_vifi_jax.models import ifrnet
+  model = ifrnet.IFRNet(size)
+
+  @jax.jit
+  def mse(params, img0, img1, refs):  # refs [T, B, H, W, 3] -> [T, B] each
+    embt = jnp.full((img0.shape[0], 1, 1, 1), ifrnet.EMBT, jnp.float32)
+    pred = model.apply({"params": params}, img0, img1, embt)["pred"]
+    err = lambda x: jnp.mean(jnp.square(refs - x[None]), axis=(2, 3, 4))
+    return err(pred), err(0.5 * (img0 + img1))
+
+  ours, base = [], []
+  for start in range(0, len(reader), batch_size):
+    idx = range(start, min(start + batch_size, len(reader)))
+    frames = np.stack([triplets.to_float(reader.triplet(t)) for t in idx])
+    refs = np.stack([np.stack([triplets.to_float(reader.frame_at(t, tau)) for t in idx])
+                     for tau in taus])
+    a, b = jax.device_get(mse(params, frames[:, 0], frames[:, 2], refs))
+    ours.append(np.asarray(a))
+    base.append(np.asarray(b))
+  score = lambda m: [float(v) for v in np.mean(vfi_training.psnr(np.concatenate(m, 1)), 1)]
+  return score(ours), score(base)
+
+
 def main(argv=None) -> dict:
   """Prints and returns ``{"rows": [{"gap", "psnr", "psnr_average_baseline", ...}], ...}``."""
   args = cli.parse_flags(define_flags, argv, __doc__)
   gaps = _gaps(args.gaps)
+  taus = _gaps(args.taus)
+  if any(not 0 <= tau <= 1 for tau in taus):
+    raise cli.UsageError(f"--taus {','.join(args.taus)}: each tau must lie in [0, 1]")
   render_size = _render_size(args.render_size)
   # pylint: disable=import-outside-toplevel
   import jax
@@ -126,9 +167,18 @@ def main(argv=None) -> dict:
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
            "psnr_exact_flow_blend": exact_flow_psnr(reader, batch),
            "seconds": round(time.time() - start, 1)}
+    if taus:
+      row["taus"] = taus
+      row["psnr_at_tau"], row["psnr_average_at_tau"] = timing_psnr(params, reader, taus, size,
+                                                                  batch)
     rows.append(row)
     print(f"{gap:>5g} {ev['psnr']:>10.2f} {ev['psnr_average_baseline']:>11.2f} {row['gain']:>+8.2f} "
           f"{row['psnr_exact_flow_blend']:>20.2f}")
+  for row in rows if taus else ():
+    print(f"gap {row['gap']:g}, dB against the exact frame at t + tau * gap:")
+    print("  tau      " + " ".join(f"{tau:>6.2f}" for tau in taus))
+    print("  IFRNet   " + " ".join(f"{v:>6.2f}" for v in row["psnr_at_tau"]))
+    print("  average  " + " ".join(f"{v:>6.2f}" for v in row["psnr_average_at_tau"]))
   result = {"vfi_size": size, "height": height, "width": width, "render_size": render_size,
             "family": args.synthetic_family,
             "worlds": seeds,

@@ -348,6 +348,22 @@ def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(
   assert "rendered at 320x96 and resized" in capsys.readouterr().out
   with pytest.raises(cli.UsageError, match="--render_size 96: expected HxW"):
     tool.main(["--random_init", "--render_size", "96"])
+  # The frame's timing: against the exact frames at t + tau (tau = 0.5: the middle frame).
+  np.testing.assert_array_equal(reader.frame_at(2, 0.5), reader.triplet(2)[1])
+  np.testing.assert_array_equal(reader.frame_at(2, 0.25),
+                                synthetic.render_frame(scene, 2.25, 48, 160)["image"])
+  timed = tool.main(["--random_init", "--vfi_size", "small", "--height", "48", "--width", "160",
+                     "--worlds", "1", "--frames", "2", "--batch_size", "2", "--gaps", "1",
+                     "--taus", "0,0.5,1"])
+  row = timed["rows"][0]
+  assert row["psnr_average_at_tau"][1] == pytest.approx(row["psnr_average_baseline"], abs=1e-4)
+  assert row["psnr_at_tau"][1] == pytest.approx(row["psnr"], abs=1e-4)
+  # The average is closer to either neighbour than to the middle frame.
+  edges = row["psnr_average_at_tau"]
+  assert min(edges[0], edges[2]) > edges[1]
+  assert "dB against the exact frame at t + tau * gap" in capsys.readouterr().out
+  with pytest.raises(cli.UsageError, match="each tau must lie in"):
+    tool.main(["--random_init", "--taus", "1.5"])
   with pytest.raises(SystemExit) as exit_info:
     cli.run(tool.main, ["--random_init", "--vfi_weights", "x"])
   assert exit_info.value.code == 1

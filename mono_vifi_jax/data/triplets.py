@@ -129,6 +129,12 @@ class SyntheticMidframes:
     scene_index, start = self._starts[int(t)]
     return np.stack([self._frame(scene_index, start + k * self.gap / 2) for k in range(3)])
 
+  def frame_at(self, t: int, tau: float) -> np.ndarray:
+    """uint8 ``[H, W, 3]``: sample ``t``'s world at ``t + tau·gap`` (``tau`` = ½: its middle
+    frame), rendered and resized as the triplet's frames."""
+    scene_index, start = self._starts[int(t)]
+    return self._frame(scene_index, start + float(tau) * self.gap)
+
   def flows(self, t: int) -> np.ndarray:
     """float32 ``[2, H, W, 2]``: sample ``t``'s exact flows from its middle frame to its
     first and to its last frame (IFRNet's ``flow0`` and ``flow1``), in pixels of
