@@ -12,7 +12,9 @@ against the exact middle frame (``data.triplets.SyntheticMidframes``,
 teacher's training triplets); gap 1 is what Mono-ViFI asks of it (t ± ½).
 The last column is what flows could give: the two neighbours warped by the
 world's exact flows from the middle frame (``synthetic.render_flow``) and
-averaged, IFRNet's merge with perfect flows and an even mask. With ``--taus``
+averaged, IFRNet's merge with perfect flows and an even mask; then the mean
+end-point error of IFRNet's two flows from the middle frame against the exact
+ones, and that of zero flow (the exact flows' mean length). With ``--taus``
 it also scores the interpolated frame (asked for at ½) against the exact frames
 at ``t + τ·gap``: a frame that holds the scene at time ½ peaks there; a blend of
 the neighbours is as close to every time in between.
@@ -90,6 +92,36 @@ def exact_flow_psnr(reader, batch_size: int) -> float:
   return float(np.mean(vfi_training.psnr(np.concatenate(out))))
 
 
+def flow_error(params, reader, size: str, batch_size: int):
+  """``(ifrnet, zero)``: mean end-point error in pixels of IFRNet's two flows from the
+  middle frame (``flow0``, ``flow1``) against ``reader``'s exact ones, and of zero flow."""
+  # pylint: disable=import-outside-toplevel
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from mono_vifi_jax.data import triplets
+  from mono_vifi_jax.models import ifrnet
+  model = ifrnet.IFRNet(size)
+
+  @jax.jit
+  def epe(params, img0, img1, flows):  # flows [B, 2, H, W, 2] -> [B] each
+    embt = jnp.full((img0.shape[0], 1, 1, 1), ifrnet.EMBT, jnp.float32)
+    out = model.apply({"params": params}, img0, img1, embt)
+    pred = jnp.stack([out["flow0"], out["flow1"]], 1)
+    norm = lambda f: jnp.mean(jnp.sqrt(jnp.sum(jnp.square(f), -1)), axis=(1, 2, 3))
+    return norm(pred - flows), norm(flows)
+
+  ours, zero = [], []
+  for start in range(0, len(reader), batch_size):
+    idx = range(start, min(start + batch_size, len(reader)))
+    frames = np.stack([triplets.to_float(reader.triplet(t)) for t in idx])
+    flows = np.stack([reader.flows(t) for t in idx])
+    a, b = jax.device_get(epe(params, frames[:, 0], frames[:, 2], flows))
+    ours.append(np.asarray(a))
+    zero.append(np.asarray(b))
+  return float(np.mean(np.concatenate(ours))), float(np.mean(np.concatenate(zero)))
+
+
 def timing_psnr(params, reader, taus, size: str, batch_size: int):
   """``(ifrnet, average)``: mean PSNR, one per ``tau``, of IFRNet's frame at ½ and of the
   neighbours' average against ``reader.frame_at(t, tau)`` (a ``SyntheticMidframes``)."""
@@ -157,7 +189,7 @@ def main(argv=None) -> dict:
   print(f"IFRNet-{size} at {width}x{height}{rendered}, {args.worlds} synthetic "
         f"{args.synthetic_family} test worlds x {args.frames} triplets per gap")
   print(f"{'gap':>5} {'IFRNet dB':>10} {'average dB':>11} {'gain dB':>8} "
-        f"{'exact-flow blend dB':>20}")
+        f"{'exact-flow blend dB':>20} {'flow EPE px':>12} {'zero flow px':>13}")
   for gap in gaps:
     start = time.time()
     reader = triplets.SyntheticMidframes(seeds, args.frames, gap, height, width,
@@ -166,14 +198,16 @@ def main(argv=None) -> dict:
     ev = vfi_training.evaluate_psnr(params, reader, size=size, batch_size=batch, mesh=mesh)
     row = {"gap": gap, **ev, "gain": ev["psnr"] - ev["psnr_average_baseline"],
            "psnr_exact_flow_blend": exact_flow_psnr(reader, batch),
+           **dict(zip(("flow_epe", "zero_flow_epe"), flow_error(params, reader, size, batch))),
            "seconds": round(time.time() - start, 1)}
     if taus:
       row["taus"] = taus
       row["psnr_at_tau"], row["psnr_average_at_tau"] = timing_psnr(params, reader, taus, size,
                                                                   batch)
     rows.append(row)
-    print(f"{gap:>5g} {ev['psnr']:>10.2f} {ev['psnr_average_baseline']:>11.2f} {row['gain']:>+8.2f} "
-          f"{row['psnr_exact_flow_blend']:>20.2f}")
+    print(f"{gap:>5g} {ev['psnr']:>10.2f} {ev['psnr_average_baseline']:>11.2f} "
+          f"{row['gain']:>+8.2f} {row['psnr_exact_flow_blend']:>20.2f} {row['flow_epe']:>12.2f} "
+          f"{row['zero_flow_epe']:>13.2f}")
   for row in rows if taus else ():
     print(f"gap {row['gap']:g}, dB against the exact frame at t + tau * gap:")
     print("  tau      " + " ".join(f"{tau:>6.2f}" for tau in taus))

@@ -338,6 +338,9 @@ def test_synthetic_midframes_are_exact_renders_and_the_teacher_tool_scores_them(
   # The neighbours warped by the exact flows are far closer to it than their average.
   for r in res["rows"]:
     assert r["psnr_exact_flow_blend"] > r["psnr_average_baseline"] + 3.0, r
+    assert r["flow_epe"] > 0 and r["zero_flow_epe"] > 0, r
+  # Twice the gap, about twice the motion.
+  assert res["rows"][1]["zero_flow_epe"] > 1.5 * res["rows"][0]["zero_flow_epe"]
   assert "IFRNet-small at 160x48" in capsys.readouterr().out
   # Rendered at a store's size and resized, as the teacher's training frames are.
   resized = tool.main(["--random_init", "--vfi_size", "small", "--height", "48", "--width", "160",
