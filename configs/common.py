@@ -89,7 +89,9 @@ FIELD_HELP = {
                       "the pixels whose restored depth is blended with the zero fill",
     "loss.virtual_frames": "teacher (official): the virtual targets t-1/2, t+1/2 are the "
                            "interpolator's; exact (not official; the synthetic world): the "
-                           "world's own frames there, rendered for each sample",
+                           "world's own frames there, rendered for each sample; exact_targets "
+                           "/ exact_inputs: those as the photometric targets / network inputs "
+                           "only",
 
     "phases": "the run's stages by name, each {start, objective, lr, lr_scales, init, strides}, "
               "in the order of their start steps (mono_vifi_jax/trainer.py, Phase)",
@@ -186,7 +188,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.multi_frame = True
   c.loss.virtual_pose = "network"  # official; "interpolated": not official
   c.loss.sadc_mask = "official"  # "interior": not official
-  c.loss.virtual_frames = "teacher"  # "exact": not official (synthetic only)
+  c.loss.virtual_frames = "teacher"  # "exact", "exact_targets", "exact_inputs": not official
 
   # The official run is one phase: the Mono-ViFI objective at optim.lr throughout.
   c.phases = ml_collections.ConfigDict({"main": phase("mono_vifi")})

@@ -355,7 +355,10 @@ def _pose_transforms(nets: Networks, params, batch_stats, firsts: Array, seconds
 
 VIRTUAL_POSES = ("network", "interpolated")
 SADC_MASKS = ("official", "interior")
-VIRTUAL_FRAMES = ("teacher", "exact")
+# Where the virtual frames t ± ½ come from: the teacher, or the batch's exact
+# frames_virtual in both roles, as the photometric targets only, or as the networks'
+# inputs only (the other role keeps the teacher's).
+VIRTUAL_FRAMES = ("teacher", "exact", "exact_targets", "exact_inputs")
 
 
 def virtual_pose_mix(embt: float = EMBT) -> np.ndarray:
@@ -425,7 +428,10 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     virtual_frames: ``"teacher"`` (official): the virtual targets n_t and p_t
       are the frozen interpolator's; ``"exact"`` (not official; the synthetic
       world): they are the batch's ``frames_virtual``, the frames a perfect
-      teacher would give. The interpolator still gives the fusion's flows and mask.
+      teacher would give; ``"exact_targets"``: those as the photometric targets
+      (and their affine views) only, the teacher's as the pose, encoder and
+      fusion inputs; ``"exact_inputs"``: the other way round. The interpolator
+      still gives the fusion's flows and mask.
     train: BatchNorm on batch statistics (updating the running ones).
     data_shards: the number of devices the batch axis is sharded over; the
       networks then run data-parallel (``map_calls``).
@@ -453,14 +459,18 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       jnp.stack([plain[pair[1]] for _, pair in VFI_CALLS]), data_shards=data_shards))
   if virtual_frames not in VIRTUAL_FRAMES:
     raise ValueError(f"virtual_frames must be one of {VIRTUAL_FRAMES}, got {virtual_frames!r}")
-  if virtual_frames == "exact":
+  n_t, p_t = (vfi["pred"][i] for i in _call_index(VFI_CALLS, ("n_t", "p_t")))
+  tg_n_t, tg_p_t = n_t, p_t  # the photometric targets (n_t, p_t: the networks' inputs)
+  if virtual_frames != "teacher":
     if "frames_virtual" not in batch:
-      raise ValueError("virtual_frames='exact' needs the batch's frames_virtual (a pipeline "
-                       "made with a virtual-frame source, data.batching.TrainPipeline)")
+      raise ValueError(f"virtual_frames={virtual_frames!r} needs the batch's frames_virtual (a "
+                       "pipeline made with a virtual-frame source, data.batching.TrainPipeline)")
     v = batch["frames_virtual"].astype(jnp.float32)
-    n_t, p_t = v[:, 0], v[:, 1]
-  else:
-    n_t, p_t = (vfi["pred"][i] for i in _call_index(VFI_CALLS, ("n_t", "p_t")))
+    exact = (v[:, 0], v[:, 1])
+    if virtual_frames in ("exact", "exact_inputs"):
+      n_t, p_t = exact
+    if virtual_frames in ("exact", "exact_targets"):
+      tg_n_t, tg_p_t = exact
   by_target = jnp.array(_call_index(VFI_CALLS, MF_FLOWS))  # VFI call of each target
 
   # 2. Poses, 6 calls, the earlier frame first; backward pairs are inverted
@@ -485,6 +495,9 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     frame_of.update({"r0": batch["frame_affine_aug"].astype(jnp.float32),
                      "r_n_t": affine.affine_image(n_t, angle, box),
                      "r_p_t": affine.affine_image(p_t, angle, box)})
+    tg_r_n_t, tg_r_p_t = frame_of["r_n_t"], frame_of["r_p_t"]
+    if virtual_frames in ("exact_targets", "exact_inputs"):
+      tg_r_n_t, tg_r_p_t = (affine.affine_image(x, angle, box) for x in (tg_n_t, tg_p_t))
   enc_inputs = [frame_of[name] for name in ENCODER_CALLS if name in frame_of]
   #    Drop path (Lite-Mono) draws an independent mask in every call.
   enc_rngs = (jax.random.split(jax.random.fold_in(rng, DROPOUT_STREAM), len(enc_inputs))
@@ -515,7 +528,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 
   # 6. The photometric losses: 3 single-frame, 3 multi-frame and 3 affine-view.
   #    Sources are always frames −1 and +1 (their affine views for the affine branch).
-  targets = [c_0, n_t, p_t] * 2
+  targets = [c_0, tg_n_t, tg_p_t] * 2
   srcs = [(c_m1, c_1)] * 6
   poses_prev, poses_next = [t_prev] * 2, [t_next] * 2
   masks = [jnp.ones_like(c_0[..., :1])] * 6
@@ -523,7 +536,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   depths = [depth_sf[:3], depth_mf]
   if use_affine:
     r = batch["frames_affine"].astype(jnp.float32)
-    targets += [r[:, 1], frame_of["r_n_t"], frame_of["r_p_t"]]
+    targets += [r[:, 1], tg_r_n_t, tg_r_p_t]
     srcs += [(r[:, 0], r[:, 2])] * 3
     rectify = jax.vmap(affine.rectify_pose, in_axes=(0, None))
     poses_prev.append(rectify(t_prev, batch["Rc"]))
@@ -568,7 +581,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 
   loss = loss_base + lamda * loss_dc
   terms.update({"loss": loss, "loss_base": loss_base, "loss_dc": loss_dc})
-  outputs = {"disp/0": disp_sf[0], "disp_mf/0": disp_mf[0], "vfi/nt": n_t, "vfi/pt": p_t}
+  outputs = {"disp/0": disp_sf[0], "disp_mf/0": disp_mf[0], "vfi/nt": tg_n_t, "vfi/pt": tg_p_t}
   new_stats = {"encoder": enc_stats, "pose_encoder": pose_stats}
   return loss, (new_stats, terms, outputs)
 

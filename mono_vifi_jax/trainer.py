@@ -48,12 +48,13 @@ def open_dataset(config: ml_collections.ConfigDict, workdir: str, split: str):
 
 def virtual_frame_source(config: ml_collections.ConfigDict, split: frame_store.FrameSplit):
   """The source of the batches' exact ``frames_virtual`` when ``config.loss.virtual_frames``
-  is ``"exact"`` (the built-in synthetic world only; not official), else None."""
-  if config.loss.virtual_frames != "exact":
+  is not ``"teacher"`` (the built-in synthetic world only; not official), else None."""
+  if config.loss.virtual_frames == "teacher":
     return None
   if config.data.name != "synthetic":
-    raise ValueError(f"config.loss.virtual_frames='exact' needs the built-in synthetic world, not "
-                     f"data.name={config.data.name!r}: a video holds no frame between two frames")
+    raise ValueError(f"config.loss.virtual_frames={config.loss.virtual_frames!r} needs the "
+                     f"built-in synthetic world, not data.name={config.data.name!r}: a video "
+                     "holds no frame between two frames")
   from mono_vifi_jax.data import synthetic_tfds  # pylint: disable=import-outside-toplevel
   source = synthetic_tfds.VirtualFrames(config.data.synthetic_family)
   source.check(frame_store.read_frame(split, 0))

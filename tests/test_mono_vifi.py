@@ -501,6 +501,22 @@ def test_exact_virtual_frames_replace_the_teachers(inputs, eval_no_affine):
     assert sf.rel_err(terms[name], official[name]) <= TERM_TOL, name
   for name in ("base/sf_nt", "base/sf_pt", "base/mf_nt", "base/mf_pt"):
     assert sf.rel_err(terms[name], official[name]) > 1e-4, name
+  # One role each: the targets move the photometric terms only; the inputs move the
+  # disparities too, and with them SVDC, as the exact frames in both roles do.
+  for mode in ("exact_targets", "exact_inputs"):
+    _, (_, split, out) = sf.to_numpy(jax.jit(functools.partial(
+        mono_vifi.compute_losses, nets=sf.nets(), use_affine=False, train=False,
+        virtual_frames=mode))(params, stats, vfi, others, key))
+    svdc_as = official if mode == "exact_targets" else terms
+    for name in ("base/sf_0", "base/mf_0", "svdc/0"):
+      assert sf.rel_err(split[name], official[name]) <= TERM_TOL, (mode, name)
+    for name in ("svdc/nt", "svdc/pt"):
+      assert sf.rel_err(split[name], svdc_as[name]) <= TERM_TOL, (mode, name)
+    for name in ("base/sf_nt", "base/mf_pt"):  # (the fixture's disparities barely follow input)
+      assert sf.rel_err(split[name], official[name]) > 2 * TERM_TOL, (mode, name)
+      assert sf.rel_err(split[name], terms[name]) > 2 * TERM_TOL, (mode, name)
+    want = frames[:, 0] if mode == "exact_targets" else outputs["vfi/nt"]
+    np.testing.assert_array_equal(out["vfi/nt"], want)
   with pytest.raises(ValueError, match="needs the batch's frames_virtual"):
     mono_vifi.compute_losses(params, stats, vfi, batch, key, nets=sf.nets(), use_affine=False,
                              virtual_frames="exact")

@@ -298,8 +298,10 @@ def test_loss_options_pass_the_virtual_frames_and_refuse_an_unknown_one():
   c.loss.virtual_frames = "exact"
   assert trainer.loss_options(c)["objective_options"]["virtual_frames"] == "exact"
   c.data.name = "kitti"
-  with pytest.raises(ValueError, match="needs the built-in synthetic world"):
-    trainer.virtual_frame_source(c, None)
+  for mode in ("exact", "exact_targets", "exact_inputs"):
+    c.loss.virtual_frames = mode
+    with pytest.raises(ValueError, match="needs the built-in synthetic world"):
+      trainer.virtual_frame_source(c, None)
   c.loss.virtual_frames = "oracle"
   with pytest.raises(ValueError, match="config.loss.virtual_frames must be one of"):
     trainer.loss_options(c)
