@@ -15,8 +15,8 @@ family's world is built once, in ``<workdir>/data``, and a run lives in
 
 Written to the workdir: ``robustness.md`` and ``robustness.json`` (Abs Rel of the
 single- and multi-frame models and of the constant baseline, how far below the
-baseline each is, whether multi-frame is at most single-frame, the wall time of
-each run) and ``robustness.png`` (every run's first test picture, one row per
+baseline each is, the same on the static and on the moving pixels, whether
+multi-frame is at most single-frame, the wall time of each run) and ``robustness.png`` (every run's first test picture, one row per
 family). The goal it checks (``GOAL_BELOW_CONSTANT``): both models at least 30%
 below the constant baseline in every run, and multi-frame ≤ single-frame.
 ``--quick`` is a smoke test: the tiny world at 32×64, an untrained teacher and 3 steps.
@@ -39,6 +39,7 @@ DEFAULT_CONFIG = os.path.join(_ROOT, "configs", "synthetic_demo.py")
 GOAL_BELOW_CONSTANT = 0.30  # fraction of the constant baseline's Abs Rel to be below
 TIME_FILE = "robustness_time.json"  # per run: the wall time of its first complete run
 MODELS = (("single", "single-frame (trained)"), ("multi", "multi-frame (trained)"))
+REGIONS = ("static", "dynamic")  # run.REGIONS: the final table's per-region rows
 
 
 def define_flags(fv: flags.FlagValues) -> None:
@@ -86,6 +87,8 @@ def run_config(config, family: str, seed: int, workdir: str):
 
 
 def _abs_rel(summary, key):
+  if key not in summary:  # e.g. the region rows of a run finished before they existed
+    return float("nan")
   value = summary[key]["metrics"].get("abs_rel")
   return float("nan") if value is None else float(value)
 
@@ -97,6 +100,11 @@ def row(family: str, seed: int, summary, seconds) -> dict:
   for name, key in MODELS:
     out[name] = _abs_rel(summary, key)
     out[f"{name}_below"] = 1.0 - out[name] / constant
+  for region in REGIONS:  # the same models on the static and on the moving pixels
+    base = out[f"{region}_constant"] = _abs_rel(summary, f"constant depth, {region}")
+    for name, _ in MODELS:
+      out[f"{region}_{name}"] = _abs_rel(summary, f"{name}-frame, {region}")
+      out[f"{region}_{name}_below"] = 1.0 - out[f"{region}_{name}"] / base
   out["multi_le_single"] = out["multi"] <= out["single"]
   out["goal"] = bool(min(out["single_below"], out["multi_below"]) >= GOAL_BELOW_CONSTANT
                      and out["multi_le_single"])
@@ -110,16 +118,27 @@ def format_markdown(rows, config) -> str:
            "Rel is below the constant-depth baseline's (goal: ≥ "
            f"{100 * GOAL_BELOW_CONSTANT:.0f}% for both, and multi ≤ single).", "",
            "| family | seed | single Abs Rel | multi Abs Rel | constant | single below | "
-           "multi below | multi ≤ single | goal | wall time |", "|" + "---|" * 10]
+           "multi below | multi ≤ single | goal | static: below (single / multi) | "
+           "moving: below (single / multi) | wall time |", "|" + "---|" * 12]
+
+  def below(r, region):
+    if r[f"{region}_single"] != r[f"{region}_single"]:  # NaN: no region tables
+      return "—"
+    return (f"{100 * r[f'{region}_single_below']:.0f}% / {100 * r[f'{region}_multi_below']:.0f}% "
+            f"({r[f'{region}_single']:.3f} / {r[f'{region}_multi']:.3f} vs "
+            f"{r[f'{region}_constant']:.3f})")
+
   for r in rows:
     wall = "—" if r["seconds"] is None else f"{r['seconds'] / 60:.1f} min"
     lines.append(
         f"| {r['family']} | {r['seed']} | {r['single']:.3f} | {r['multi']:.3f} | "
         f"{r['constant']:.3f} | {100 * r['single_below']:.0f}% | {100 * r['multi_below']:.0f}% | "
         f"{'yes' if r['multi_le_single'] else 'no'} | {'met' if r['goal'] else 'not met'} | "
-        f"{wall} |")
+        f"{below(r, 'static')} | {below(r, 'dynamic')} | {wall} |")
   met = sum(r["goal"] for r in rows)
-  lines += ["", f"Goal met in {met} of {len(rows)} runs."]
+  lines += ["", f"Goal met in {met} of {len(rows)} runs. The static and moving columns score "
+            "the same models on the pixels whose point is fixed in the world and on the moving "
+            "objects' (each median-scaled on its own pixels); the goal is on all pixels."]
   return "\n".join(lines)
 
 

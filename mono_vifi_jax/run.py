@@ -10,8 +10,10 @@
    (``<workdir>/benchmarks.json``).
 5. On a test split with ground truth: single- and multi-frame metrics next to
    two baselines (the untrained network, and a constant depth after median
-   scaling), printed and written to ``<workdir>/results.json``; depth and
-   Abs-Rel error pictures and the loss curves in ``<workdir>/pictures``.
+   scaling), printed and written to ``<workdir>/results.json``, with the same
+   models on the static and the dynamic pixels where the split marks them (the
+   synthetic world); depth and Abs-Rel error pictures and the loss curves in
+   ``<workdir>/pictures``.
 """
 
 import json
@@ -147,11 +149,18 @@ def export_weights(workdir: str, variables: Mapping[str, Any], config) -> str:
   return path
 
 
+# Pixel regions scored on their own in the final table when the test split's records mark
+# the pixels that move (``dynamic``: the synthetic world's moving cars and pedestrians; its
+# backdrop lies outside every protocol's depth mask).
+REGIONS = ("static", "dynamic")
+
+
 class TestSetEvaluator:
   """Single- and multi-frame metrics on a test split with ground truth.
 
-  The split is read once (network-size frames, native ground truth), so
-  evaluating several models costs only their forward passes.
+  The split is read once (network-size frames, native ground truth, and the
+  ``REGIONS`` masks where its records have a ``dynamic`` mask at the GT's size),
+  so evaluating several models costs only their forward passes.
   """
 
   def __init__(self, config, workdir: str, protocol: Optional[str] = None,
@@ -176,6 +185,17 @@ class TestSetEvaluator:
         gts.append(batch["depth"][i, :h, :w])
     self.frames = np.stack(frames)
     self.gts = gts
+    self.regions = self._read_regions(split)
+
+  def _read_regions(self, split) -> Optional[Dict[str, list]]:
+    """``{region: [bool [H, W]]}`` of the scored frames, or None without ``dynamic`` masks."""
+    centres = [int(t) for t in np.asarray(split.triplets)[:, 1]]
+    if not centres or "dynamic" not in frame_store.read_frame(split, centres[0]):
+      return None
+    dynamic = [np.asarray(frame_store.read_frame(split, i)["dynamic"], bool) for i in centres]
+    if any(d.shape != g.shape for d, g in zip(dynamic, self.gts)):
+      return None  # masks not at the GT's size: no region tables
+    return {"static": [~d for d in dynamic], "dynamic": dynamic}
 
   def disparities(self, variables: Mapping[str, Any], model: str = "both") -> Dict[str, np.ndarray]:
     pred = predictor_lib.Predictor(
@@ -184,8 +204,14 @@ class TestSetEvaluator:
         metadata={"backbone": self.config.model.backbone})
     return pred.predict(self.frames)
 
-  def score(self, disps: np.ndarray) -> metrics_lib.MetricAccumulator:
-    return protocols.evaluate_split(self.protocol, list(disps), self.gts)
+  def score(self, disps: np.ndarray, region: Optional[str] = None) -> metrics_lib.MetricAccumulator:
+    """The metrics of ``disps`` (one per scored frame), on the pixels of ``region`` (a
+    ``REGIONS`` name; the ratio of the median scaling from that region too) or on all."""
+    if region is None:
+      return protocols.evaluate_split(self.protocol, list(disps), self.gts)
+    if self.regions is None:
+      raise ValueError(f"the test split has no {region!r} masks (records without 'dynamic')")
+    return protocols.evaluate_split(self.protocol, list(disps), self.gts, self.regions[region])
 
   def evaluate(self, variables: Mapping[str, Any]):
     """``({"single", "multi"}: accumulators, the disparities they score)``."""
@@ -365,8 +391,13 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
   fresh = eval_variables({k: v for k, v in fresh.items() if k != "vfi"}, config, state.vfi)
   results["single-frame (untrained)"] = evaluator.score(
       evaluator.disparities(fresh, "single")["disp"])
-  results["constant depth"] = evaluator.score(np.full((len(evaluator.gts), config.data.height,
-                                                       config.data.width), 0.5, np.float32))
+  constant = np.full((len(evaluator.gts), config.data.height, config.data.width), 0.5, np.float32)
+  results["constant depth"] = evaluator.score(constant)
+  if evaluator.regions is not None:
+    for region in REGIONS:
+      for name, disp in (("single-frame", disps["disp"]), ("multi-frame", disps["disp_mf"]),
+                         ("constant depth", constant)):
+        results[f"{name}, {region}"] = evaluator.score(disp, region)
   summary = {name: acc.to_json() for name, acc in results.items()}
   print(format_table(summary), flush=True)
   if jax.process_index() == 0:

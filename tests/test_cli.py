@@ -159,3 +159,40 @@ def test_a_folder_store_gets_a_teacher(tmp_path):
   held_out = frame_store.FrameSplit(source, np.array([(0, 1, 2), (1, 2, 3)]), "test", (24, 40))
   evaluator = run.TestSetEvaluator(c, str(tmp_path / "run"), split=held_out)
   assert evaluator.frames.shape == (2, 3, 64, 96, 3) and len(evaluator.gts) == 2
+
+
+def test_test_set_scores_static_and_moving_pixels_where_the_split_marks_them(tmp_path):
+  """Records with a ``dynamic`` mask give region tables, each median-scaled on its own pixels."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from configs import folder as folder_config  # pylint: disable=import-outside-toplevel
+  from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel
+  c = folder_config.get_config("scratch")
+  c.data.height, c.data.width = 64, 96
+  k = np.array([[0.5, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]], np.float32)
+  depth = np.full((24, 40), 5.0, np.float32)
+  depth[:, 30:] = 20.0  # a car: 4x as far as the rest
+  dynamic = np.zeros((24, 40), bool)
+  dynamic[:, 30:] = True
+  rng = np.random.default_rng(0)
+  source = [{"image": rng.integers(0, 256, (24, 40, 3), dtype=np.uint8), "K": k, "depth": depth,
+             "dynamic": dynamic, "sequence": b"s", "frame_index": np.int64(i)} for i in range(4)]
+  triplets = np.array([(0, 1, 2), (1, 2, 3)])
+  evaluator = run.TestSetEvaluator(c, str(tmp_path / "run"),
+                                   split=frame_store.FrameSplit(source, triplets, "test", (24, 40)))
+  assert [m.sum() for m in evaluator.regions["dynamic"]] == [240, 240]
+  constant = np.full((2, 64, 96), 0.5, np.float32)
+  whole = evaluator.score(constant).means()["abs_rel"]
+  static = evaluator.score(constant, "static").means()["abs_rel"]
+  moving = evaluator.score(constant, "dynamic").means()["abs_rel"]
+  # Median-scaled on all pixels a constant depth is 5 m: the car is off by 3/4; on each region
+  # alone it is exact.
+  assert whole == pytest.approx(0.25 * 0.75, rel=1e-5)
+  assert static == pytest.approx(0.0, abs=1e-6) and moving == pytest.approx(0.0, abs=1e-6)
+  # Without masks (or with masks not at the GT's size) there are no region tables.
+  for records in ([{k: v for k, v in r.items() if k != "dynamic"} for r in source],
+                  [{**r, "dynamic": np.zeros((12, 20), bool)} for r in source]):
+    plain = run.TestSetEvaluator(c, str(tmp_path / "run"),
+                                 split=frame_store.FrameSplit(records, triplets, "test", (24, 40)))
+    assert plain.regions is None
+    with pytest.raises(ValueError, match="no 'static' masks"):
+      plain.score(constant, "static")

@@ -60,8 +60,28 @@ def test_the_goal_needs_both_models_30_percent_below_constant_and_multi_at_most_
   assert not robustness.row("van", 1, summary(0.43, 0.41), None)["goal"]  # 28% below
   assert not robustness.row("van", 2, summary(0.40, 0.41), None)["goal"]  # multi > single
   text = robustness.format_markdown([met], synthetic_demo.get_config())
-  assert "| van | 0 | 0.400 | 0.390 | 0.600 | 33% | 35% | yes | met | 10.0 min |" in text
-  assert text.endswith("Goal met in 1 of 1 runs.")
+  # A run without region rows (finished before they existed) shows none.
+  assert "| van | 0 | 0.400 | 0.390 | 0.600 | 33% | 35% | yes | met | — | — | 10.0 min |" in text
+  assert "Goal met in 1 of 1 runs." in text
+
+
+def test_the_table_shows_the_static_and_the_moving_pixels_beside_the_goal(robustness):
+  entry = lambda v: {"metrics": {"abs_rel": v}}
+  summary = {"single-frame (trained)": entry(0.45), "multi-frame (trained)": entry(0.44),
+             "constant depth": entry(0.5)}
+  for region, (single, multi, constant) in (("static", (0.2, 0.18, 0.4)),
+                                            ("dynamic", (0.9, 0.8, 0.6))):
+    summary.update({f"single-frame, {region}": entry(single),
+                    f"multi-frame, {region}": entry(multi),
+                    f"constant depth, {region}": entry(constant)})
+  r = robustness.row("highway", 0, summary, 60.0)
+  assert not r["goal"]  # the goal stays on all pixels
+  assert r["static_single_below"] == pytest.approx(0.5) and r["dynamic_multi_below"] == (
+      pytest.approx(1 - 0.8 / 0.6))
+  text = robustness.format_markdown([r], synthetic_demo.get_config())
+  assert ("| highway | 0 | 0.450 | 0.440 | 0.500 | 10% | 12% | yes | not met | "
+          "50% / 55% (0.200 / 0.180 vs 0.400) | -50% / -33% (0.900 / 0.800 vs 0.600) | 1.0 min |"
+          in text)
 
 
 @pytest.mark.slow
