@@ -11,7 +11,8 @@ Every (family, seed) is one whole run of the config (default
 warm-up, the Mono-ViFI phase and the evaluation on that family's held-out
 sequences, next to the constant-depth baseline. The runs are independent; each
 family's world is built once, in ``<workdir>/data``, and a run lives in
-``<workdir>/<family>/seed_<seed>`` (running again resumes or reuses it).
+``<workdir>/<family>/seed_<seed>`` (running again resumes or reuses it;
+``--reevaluate`` scores a finished one again).
 
 Written to the workdir: ``robustness.md`` and ``robustness.json`` (Abs Rel of the
 single- and multi-frame models and of the constant baseline, how far below the
@@ -54,6 +55,8 @@ def define_flags(fv: flags.FlagValues) -> None:
   flags.DEFINE_list("seeds", ["0", "1", "2"], "Run seeds (config.seed) for every family.",
                     flag_values=fv)
   cli.define_compilation_cache(fv)
+  flags.DEFINE_boolean("reevaluate", False, "Score finished runs again (their final tables) "
+                       "instead of reusing their results.json.", flag_values=fv)
   flags.DEFINE_boolean("quick", False, "A smoke test: the tiny world at 32x64, an untrained "
                        "teacher, 2 warm-up steps and 1 Mono-ViFI step.", flag_values=fv)
 
@@ -138,7 +141,7 @@ def format_markdown(rows, config) -> str:
   met = sum(r["goal"] for r in rows)
   lines += ["", f"Goal met in {met} of {len(rows)} runs. The static and moving columns score "
             "the same models on the pixels whose point is fixed in the world and on the moving "
-            "objects' (each median-scaled on its own pixels); the goal is on all pixels."]
+            "objects', with the whole image's median scaling; the goal is on all pixels."]
   return "\n".join(lines)
 
 
@@ -160,8 +163,9 @@ def write_picture(workdir: str, run_dirs) -> None:
                                                                                   gap=4))
 
 
-def run_all(config, workdir: str, families, seeds, vfi_base):
-  """Trains (or reuses) every run and writes the table; returns its rows."""
+def run_all(config, workdir: str, families, seeds, vfi_base, reevaluate: bool = False):
+  """Trains (or reuses, or with ``reevaluate`` scores again) every run and writes the table;
+  returns its rows."""
   from mono_vifi_jax import run  # pylint: disable=import-outside-toplevel
   workdir = os.path.abspath(workdir)
   rows, dirs = [], {}
@@ -172,7 +176,7 @@ def run_all(config, workdir: str, families, seeds, vfi_base):
       print(f"== family {family!r}, seed {seed}: {run_dir}", flush=True)
       fresh = run.finished_run(c, run_dir) is None if os.path.isdir(run_dir) else True
       start = time.time()
-      summary = run.main(c, run_dir, vfi_base=vfi_base)
+      summary = run.main(c, run_dir, reevaluate=reevaluate, vfi_base=vfi_base)
       time_path = os.path.join(run_dir, TIME_FILE)
       if fresh and not os.path.exists(time_path):
         with open(time_path, "w") as f:  # a resumed or reused run keeps no time
@@ -205,7 +209,8 @@ def main(argv=None):
     seeds = [int(s) for s in args.seeds]
   except ValueError as e:
     raise ValueError(f"--seeds must be integers, got {args.seeds}") from e
-  return run_all(config, args.workdir, args.families, seeds, vfi_configs.get_config("synthetic"))
+  return run_all(config, args.workdir, args.families, seeds, vfi_configs.get_config("synthetic"),
+                 reevaluate=args.reevaluate)
 
 
 if __name__ == "__main__":

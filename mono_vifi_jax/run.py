@@ -205,13 +205,16 @@ class TestSetEvaluator:
     return pred.predict(self.frames)
 
   def score(self, disps: np.ndarray, region: Optional[str] = None) -> metrics_lib.MetricAccumulator:
-    """The metrics of ``disps`` (one per scored frame), on the pixels of ``region`` (a
-    ``REGIONS`` name; the ratio of the median scaling from that region too) or on all."""
+    """The metrics of ``disps`` (one per scored frame), on all pixels, or on those of
+    ``region`` (a ``REGIONS`` name) with the whole image's median ratio: each region's
+    share of the whole image's error, a wrong depth of the moving objects relative to the
+    static scene included (``protocols``' ``ratio_from="full"``)."""
     if region is None:
       return protocols.evaluate_split(self.protocol, list(disps), self.gts)
     if self.regions is None:
       raise ValueError(f"the test split has no {region!r} masks (records without 'dynamic')")
-    return protocols.evaluate_split(self.protocol, list(disps), self.gts, self.regions[region])
+    return protocols.evaluate_split(self.protocol, list(disps), self.gts, self.regions[region],
+                                    ratio_from="full")
 
   def evaluate(self, variables: Mapping[str, Any]):
     """``({"single", "multi"}: accumulators, the disparities they score)``."""

@@ -162,7 +162,7 @@ def test_a_folder_store_gets_a_teacher(tmp_path):
 
 
 def test_test_set_scores_static_and_moving_pixels_where_the_split_marks_them(tmp_path):
-  """Records with a ``dynamic`` mask give region tables, each median-scaled on its own pixels."""
+  """Records with a ``dynamic`` mask give region tables, scaled by the whole image's median."""
   import numpy as np  # pylint: disable=import-outside-toplevel
   from configs import folder as folder_config  # pylint: disable=import-outside-toplevel
   from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel
@@ -184,10 +184,10 @@ def test_test_set_scores_static_and_moving_pixels_where_the_split_marks_them(tmp
   whole = evaluator.score(constant).means()["abs_rel"]
   static = evaluator.score(constant, "static").means()["abs_rel"]
   moving = evaluator.score(constant, "dynamic").means()["abs_rel"]
-  # Median-scaled on all pixels a constant depth is 5 m: the car is off by 3/4; on each region
-  # alone it is exact.
+  # Median-scaled on all pixels a constant depth is 5 m: right on the static pixels, off by 3/4
+  # on the car's, a quarter of the image.
   assert whole == pytest.approx(0.25 * 0.75, rel=1e-5)
-  assert static == pytest.approx(0.0, abs=1e-6) and moving == pytest.approx(0.0, abs=1e-6)
+  assert static == pytest.approx(0.0, abs=1e-6) and moving == pytest.approx(0.75, rel=1e-5)
   # Without masks (or with masks not at the GT's size) there are no region tables.
   for records in ([{k: v for k, v in r.items() if k != "dynamic"} for r in source],
                   [{**r, "dynamic": np.zeros((12, 20), bool)} for r in source]):

@@ -45,6 +45,7 @@ def test_the_default_families_are_the_held_out_ones(robustness):
   robustness.define_flags(fv)
   fv(["robustness"])
   assert tuple(fv.families) == synthetic.HELD_OUT_FAMILIES and fv.seeds == ["0", "1", "2"]
+  assert not fv.reevaluate  # a finished run is reused as it is
 
 
 def test_the_goal_needs_both_models_30_percent_below_constant_and_multi_at_most_single(
@@ -106,5 +107,9 @@ def test_quick_robustness_run_writes_its_table(tmp_path):
     table = json.load(f)
   for model, key in (("single", "single-frame (trained)"), ("multi", "multi-frame (trained)")):
     assert table[key]["metrics"]["abs_rel"] == logged[f"eval/{model}/abs_rel"]
+  # The world marks its moving pixels, so the table has the static and the moving rows too.
+  assert table["single-frame, static"]["num_images"] == table[
+      "single-frame (trained)"]["num_images"]
+  assert 0 < r["static_single"] < 10 and 0 < r["static_constant"] < 10
   for name in ("robustness.md", "robustness.png"):
     assert (tmp_path / "rb" / name).exists(), name
