@@ -17,9 +17,10 @@ family's world is built once, in ``<workdir>/data``, and a run lives in
 Written to the workdir: ``robustness.md`` and ``robustness.json`` (Abs Rel of the
 single- and multi-frame models and of the constant baseline, how far below the
 baseline each is, the same on the static and on the moving pixels, whether
-multi-frame is at most single-frame, the wall time of each run) and ``robustness.png`` (every run's first test picture, one row per
-family). The goal it checks (``GOAL_BELOW_CONSTANT``): both models at least 30%
-below the constant baseline in every run, and multi-frame ≤ single-frame.
+multi-frame is at most single-frame, the wall time of each run) and
+``robustness.png`` (every run's first test picture, one row per family). The
+goal it checks (``GOAL_BELOW_CONSTANT``): both models at least 30% below the
+constant baseline in every run, and multi-frame ≤ single-frame.
 ``--quick`` is a smoke test: the tiny world at 32×64, an untrained teacher and 3 steps.
 """
 
@@ -40,7 +41,6 @@ DEFAULT_CONFIG = os.path.join(_ROOT, "configs", "synthetic_demo.py")
 GOAL_BELOW_CONSTANT = 0.30  # fraction of the constant baseline's Abs Rel to be below
 TIME_FILE = "robustness_time.json"  # per run: the wall time of its first complete run
 MODELS = (("single", "single-frame (trained)"), ("multi", "multi-frame (trained)"))
-REGIONS = ("static", "dynamic")  # run.REGIONS: the final table's per-region rows
 
 
 def define_flags(fv: flags.FlagValues) -> None:
@@ -98,6 +98,7 @@ def _abs_rel(summary, key):
 
 def row(family: str, seed: int, summary, seconds) -> dict:
   """One run's line of the table from its ``results.json`` summary."""
+  from mono_vifi_jax.run import REGIONS  # pylint: disable=import-outside-toplevel
   constant = _abs_rel(summary, "constant depth")
   out = {"family": family, "seed": seed, "constant": constant, "seconds": seconds}
   for name, key in MODELS:
