@@ -27,11 +27,11 @@ import numpy as np
 
 from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import metric_writer, pretrained_io, trainer, visualize
-from mono_vifi_jax.data import batching, frame_store, samples
+from mono_vifi_jax.data import frame_store, samples
 from mono_vifi_jax.evaluation import evaluators as evaluators_lib
 from mono_vifi_jax.evaluation import metrics as metrics_lib
 from mono_vifi_jax.evaluation import predictor as predictor_lib
-from mono_vifi_jax.evaluation import protocols
+from mono_vifi_jax.evaluation import protocols, sources
 
 WEIGHTS_DIR = "weights"
 PICTURES_DIR = "pictures"
@@ -159,7 +159,7 @@ class TestSetEvaluator:
   """Single- and multi-frame metrics on a test split with ground truth.
 
   The split is read once (network-size frames, native ground truth, and the
-  ``REGIONS`` masks where its records have a ``dynamic`` mask at the GT's size),
+  ``REGIONS`` masks where its records have ``dynamic`` masks: ``sources.store_samples``),
   so evaluating several models costs only their forward passes.
   """
 
@@ -172,30 +172,17 @@ class TestSetEvaluator:
     if split.depth_shape is None:
       raise ValueError(f"the test split of {config.data.name!r} has no ground-truth depth")
     self.protocol = protocol or ("synthetic" if config.data.name == "synthetic" else "folder")
-    frames, gts = [], []
-    for batch in batching.eval_batches(
-        split,
-        height=config.data.height,
-        width=config.data.width,
-        global_batch_size=8,
-        num_workers=1):
-      for i in np.flatnonzero(batch["_mask"]):
-        frames.append(batch["frames"][i])
-        h, w = batch["depth_hw"][i]
-        gts.append(batch["depth"][i, :h, :w])
+    frames, gts, regions = [], [], []
+    for sample in sources.store_samples(split, None, config.data.height, config.data.width,
+                                        batch_size=8):
+      frames.append(sample["frames"])
+      gts.append(sample["depth"])
+      regions.append(sample.get("regions"))
     self.frames = np.stack(frames)
     self.gts = gts
-    self.regions = self._read_regions(split)
-
-  def _read_regions(self, split) -> Optional[Dict[str, list]]:
-    """``{region: [bool [H, W]]}`` of the scored frames, or None without ``dynamic`` masks."""
-    centres = [int(t) for t in np.asarray(split.triplets)[:, 1]]
-    if not centres or "dynamic" not in frame_store.read_frame(split, centres[0]):
-      return None
-    dynamic = [np.asarray(frame_store.read_frame(split, i)["dynamic"], bool) for i in centres]
-    if any(d.shape != g.shape for d, g in zip(dynamic, self.gts)):
-      return None  # masks not at the GT's size: no region tables
-    return {"static": [~d for d in dynamic], "dynamic": dynamic}
+    self.regions = None  # {region: [bool [H, W]] of the scored frames}, or None
+    if regions and all(r is not None for r in regions):
+      self.regions = {name: [r[name] for r in regions] for name in REGIONS}
 
   def disparities(self, variables: Mapping[str, Any], model: str = "both") -> Dict[str, np.ndarray]:
     pred = predictor_lib.Predictor(

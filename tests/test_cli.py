@@ -11,6 +11,7 @@ import pytest
 from configs import common, synthetic_demo, vfi
 from mono_vifi_jax import checkpoint as ckpt_lib
 from mono_vifi_jax import cli, run
+from mono_vifi_jax.data.errors import DataError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 VFI_BASE = vfi.get_config("synthetic")  # the demo's teacher recipe, as train.py passes it
@@ -188,11 +189,15 @@ def test_test_set_scores_static_and_moving_pixels_where_the_split_marks_them(tmp
   # on the car's, a quarter of the image.
   assert whole == pytest.approx(0.25 * 0.75, rel=1e-5)
   assert static == pytest.approx(0.0, abs=1e-6) and moving == pytest.approx(0.75, rel=1e-5)
-  # Without masks (or with masks not at the GT's size) there are no region tables.
-  for records in ([{k: v for k, v in r.items() if k != "dynamic"} for r in source],
-                  [{**r, "dynamic": np.zeros((12, 20), bool)} for r in source]):
-    plain = run.TestSetEvaluator(c, str(tmp_path / "run"),
-                                 split=frame_store.FrameSplit(records, triplets, "test", (24, 40)))
-    assert plain.regions is None
-    with pytest.raises(ValueError, match="no 'static' masks"):
-      plain.score(constant, "static")
+  # Without masks there are no region tables; masks not at the GT's size are an error.
+  records = [{k: v for k, v in r.items() if k != "dynamic"} for r in source]
+  plain = run.TestSetEvaluator(c, str(tmp_path / "run"),
+                               split=frame_store.FrameSplit(records, triplets, "test", (24, 40)))
+  assert plain.regions is None
+  with pytest.raises(ValueError, match="no 'static' masks"):
+    plain.score(constant, "static")
+  records = [{**r, "dynamic": np.zeros((12, 20), bool)} for r in source]
+  with pytest.raises(DataError, match=r"test sample 0.*'dynamic' mask is \(12, 20\) but its depth "
+                     r"is \(24, 40\)"):
+    run.TestSetEvaluator(c, str(tmp_path / "run"),
+                         split=frame_store.FrameSplit(records, triplets, "test", (24, 40)))

@@ -115,6 +115,30 @@ def test_store_samples(tmp_path):
                                       [0, 0, 1]], rtol=1e-6)
 
 
+
+def test_store_samples_carry_the_records_moving_pixels_as_regions():
+  """A store whose records have ``dynamic`` masks yields ``regions``, cropped from the padding."""
+  from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(0)
+  k = np.array([[0.5, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]], np.float32)
+  records = []
+  for i in range(4):
+    hd, wd = (24, 40) if i % 2 else (20, 36)  # GT sizes differ: padded to the largest in batches
+    dyn = np.zeros((hd, wd), bool)
+    dyn[:, i:i + 5] = True
+    records.append({"image": rng.integers(0, 256, (hd, wd, 3), dtype=np.uint8), "K": k,
+                    "depth": np.full((hd, wd), 5.0, np.float32), "dynamic": dyn})
+  split = frame_store.FrameSplit(records, np.array([(0, 1, 2), (1, 2, 3)]), "test", (24, 40))
+  out = list(sources.store_samples(split, None, 32, 64, batch_size=2))
+  for s, centre in zip(out, (1, 2)):
+    np.testing.assert_array_equal(s["regions"]["dynamic"], records[centre]["dynamic"])
+    np.testing.assert_array_equal(s["regions"]["static"], ~records[centre]["dynamic"])
+  # A replacing ground truth of another size has no regions; one of the same size keeps them.
+  other = list(sources.store_samples(split, [np.ones((8, 8), np.float32)] * 2, 32, 64, 2))
+  assert all("regions" not in s for s in other)
+  same = list(sources.store_samples(split, [np.ones((24, 40)), np.ones((20, 36))], 32, 64, 2))
+  assert all("regions" in s for s in same)
+
 # ----------------------------------------------------------------------------
 # Registry and spec strings
 # ----------------------------------------------------------------------------

@@ -42,7 +42,9 @@ Rc and masks from ``data.affine_params``), also:
 
 Evaluation samples (``eval_sample``): ``frames``, ``K``, ``index`` as above (no
 augmentation) and, when the split has ground truth, ``depth`` ``[B, hd, wd]`` +
-``depth_hw`` (native GT, zero-padded); ``data.batching.eval_batches`` adds ``_mask``.
+``depth_hw`` (native GT, zero-padded), and ``dynamic`` bool ``[B, hd, wd]`` (the
+pixels that move, padded like ``depth``) where the records have such a mask (the
+synthetic world's); ``data.batching.eval_batches`` adds ``_mask``.
 
 Randomness
 ----------
@@ -270,5 +272,20 @@ def eval_sample(split: FrameSplit, t: int, *, height: int, width: int) -> Sample
       "index": np.int32(t),
   }
   if split.has_depth:
-    out["depth"], out["depth_hw"] = _pad_depth(split, _depth_of(exs[1], False), t)
+    depth = _depth_of(exs[1], False)
+    out["depth"], out["depth_hw"] = _pad_depth(split, depth, t)
+    if "dynamic" in exs[1]:
+      out["dynamic"] = _pad_dynamic(split, exs[1]["dynamic"], depth.shape, t)
+  return out
+
+
+def _pad_dynamic(split: FrameSplit, dynamic, shape, t: int) -> np.ndarray:
+  """The centre record's ``dynamic`` mask, zero-padded (False) like its depth."""
+  dynamic = np.asarray(dynamic, bool)
+  if dynamic.shape != tuple(shape):
+    raise DataError(f"{split.name} sample {t}", f"its 'dynamic' mask is {dynamic.shape} but "
+                    f"its depth is {tuple(shape)}", "Rebuild the store with the masks at the "
+                    "ground truth's size")
+  out = np.zeros(tuple(int(v) for v in split.depth_shape), bool)
+  out[:dynamic.shape[0], :dynamic.shape[1]] = dynamic
   return out

@@ -24,7 +24,8 @@ name               protocol             default split    samples (``sources``)
 =================  ===================  ===============  =======================================
 
 Table keys are ``"<table>/<model>"``: ``<table>`` is the benchmark's name, or
-``<name>/static``, ``<name>/dynamic`` (synthetic regions) and ``<name>/metric``
+``<name>/static``, ``<name>/dynamic`` (where samples have regions: the synthetic
+world, rendered, built or in a store) and ``<name>/metric``
 (with ``camera_height``: each image scaled by its own ground-plane fit instead
 of median scaling); ``<model>`` is ``single`` or ``multi``. Each accumulator's
 ``name`` is its key. ``table_and_model`` splits a key; ``summarize`` turns the
@@ -598,7 +599,7 @@ class StoreEvaluator(Evaluator):
 
   def _sample_bytes(self, height, width):
     gt = self.frame_split.depth_shape or (height, width)
-    return 3 * height * width * 3 * 4 + int(np.prod(gt)) * 4 + 9 * 4
+    return 3 * height * width * 3 * 4 + int(np.prod(gt)) * 6 + 9 * 4  # frames, GT, two regions
 
   def describe(self, height, width):
     del height, width

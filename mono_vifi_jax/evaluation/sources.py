@@ -14,9 +14,10 @@ Every source yields **samples**, plain dicts with these keys:
 * ``depth``: float32 ``[H, W]`` ground-truth z-depth of the centre frame in
   metres at its **native** size (0, or anything outside a protocol's range,
   where unknown); the protocols resize the prediction to it.
-* ``regions`` (synthetic only): ``{"static": bool [H, W], "dynamic": bool
-  [H, W]}``, the centre frame's pixels fixed in the world and those that are
-  not (moving cars, the backdrop): the paper's Table 4 split.
+* ``regions`` (the synthetic world, rendered or from a store whose records
+  carry ``dynamic`` masks): ``{"static": bool [H, W], "dynamic": bool [H, W]}``,
+  the centre frame's pixels fixed in the world and those that are not (moving
+  cars, the backdrop): the paper's Table 4 split.
 * ``K``: float32 ``[3, 3]`` pixel intrinsics of the centre frame at the network
   size ``h × w`` (row 0 scaled by ``w``, row 1 by ``h``). Frame stores; the
   synthetic world (its family's field of view), when the network size is known.
@@ -190,7 +191,8 @@ def open_store(store_dir: str, split_name: Optional[str], gt_file: Optional[str]
 
 def store_samples(split, gts: Optional[List[np.ndarray]], height: int, width: int,
                   batch_size: int) -> Iterator[Sample]:
-  """Samples of an opened split, in split order (module docstring: frames, depth, K).
+  """Samples of an opened split, in split order (module docstring: frames, depth, K, and
+  ``regions`` where the store's records mark the moving pixels).
 
   Args:
     split: a ``FrameSplit`` (``open_store``).
@@ -209,5 +211,11 @@ def store_samples(split, gts: Optional[List[np.ndarray]], height: int, width: in
       else:
         hd, wd = (int(v) for v in batch["depth_hw"][j])
         gt = batch["depth"][j, :hd, :wd]
-      yield {"name": f"{i:05d}", "frames": batch["frames"][j], "depth": gt, "K": batch["K"][j]}
+      sample = {"name": f"{i:05d}", "frames": batch["frames"][j], "depth": gt, "K": batch["K"][j]}
+      if "dynamic" in batch:
+        hd, wd = (int(v) for v in batch["depth_hw"][j])
+        dyn = batch["dynamic"][j, :hd, :wd]
+        if dyn.shape == gt.shape:  # a replacing GT of another size has no regions
+          sample["regions"] = {"static": ~dyn, "dynamic": dyn}
+      yield sample
       i += 1
