@@ -237,6 +237,18 @@ def from_scratch(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   return c
 
 
+def transfer(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """``from_scratch``'s recipe for footage it was not tuned on (in place; returned): its
+  teacher pre-trained with the official time reversal, and without the affine branch
+  (not official). On the synthetic world families at 64×192 it gave the best depth
+  measured, held-out and tuning families alike, with multi-frame above single-frame
+  by up to 0.015 in three of five runs (docs/robustness.md, "Two knobs"); its teacher
+  learns little flow, so it does not beat frame averaging by 1 dB."""
+  c.teacher.pretrain_time_reversal = True
+  c.loss.use_affine = False
+  return c
+
+
 def smoke_test(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """A copy of a built-in-world config shrunk to a smoke test (the scripts' ``--quick``): the
   tiny world at 32×64, an untrained teacher, logs and one picture at every step. The steps

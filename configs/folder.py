@@ -11,26 +11,29 @@ is the built-in demo's from-scratch recipe (``common.from_scratch``): it
 pre-trains its own teacher on the store's train split, warms up and trains, at
 64×192 with batch 2 for a CPU. Change ``height``/``width`` to your footage's
 aspect (multiples of 32); the teacher's crops follow. The test split, when the
-store has one with depth, is scored at the end.
+store has one with depth, is scored at the end. ``configs/folder.py:scratch_transfer``
+is the from-scratch recipe that transferred best to unseen synthetic worlds
+(``common.transfer``; docs/robustness.md).
 """
 
 from configs import common
 
-VARIANTS = ("", "scratch")
+VARIANTS = ("", "scratch", "scratch_transfer")
 
 
 def get_config(arg=None):
   variant = arg or ""
   if variant not in VARIANTS:
-    raise ValueError(f"unknown folder config {variant!r}; choose configs/folder.py or "
-                     "configs/folder.py:scratch")
+    raise ValueError(f"unknown folder config {variant!r}; choose configs/folder.py, "
+                     "configs/folder.py:scratch or configs/folder.py:scratch_transfer")
   c = common.base_config()
   c.name = "folder" if not variant else f"folder_{variant}"
   c.data.name = "folder"
-  if variant == "scratch":
+  if variant in ("scratch", "scratch_transfer"):
     c.data.height, c.data.width = 64, 192
     c.data.batch_size = 2
-    return common.from_scratch(c)
+    common.from_scratch(c)
+    return common.transfer(c) if variant == "scratch_transfer" else c
   c.data.height, c.data.width = 192, 640
   c.data.batch_size = 8
   c.optim.num_epochs = 20

@@ -14,19 +14,30 @@ with the pose decoder started as a constant forward motion
 (``init_pose_translation``), then — with the multi-frame
 model started as a copy of the single-frame one — 100 steps of the full
 Mono-ViFI objective at the official lr 1e-4 (``common.from_scratch``; docs/demo.md).
+
+``configs/synthetic_demo.py:transfer`` is the recipe that transferred best to the
+world families it was not tuned on (``common.transfer``: the teacher's official
+time reversal, no affine branch; docs/robustness.md).
 """
 
 from configs import common
 
+VARIANTS = ("", "transfer")
+
 
 def get_config(arg=None):
-  del arg
+  variant = arg or ""
+  if variant not in VARIANTS:
+    raise ValueError(f"unknown synthetic_demo config {variant!r}; choose "
+                     "configs/synthetic_demo.py or configs/synthetic_demo.py:transfer")
   c = common.base_config()
-  c.name = "synthetic_demo"
+  c.name = "synthetic_demo" if not variant else f"synthetic_demo_{variant}"
   c.data.name = "synthetic"
   c.data.synthetic_config = "small"
   c.data.height, c.data.width = 64, 192
   c.data.batch_size = 2
   common.from_scratch(c)
+  if variant == "transfer":
+    common.transfer(c)
   c.data.num_workers = 2
   return c

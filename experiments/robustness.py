@@ -4,6 +4,7 @@
   python experiments/robustness.py --families alley,highway --seeds 3,4,5 \\
       --config.data.height=96 --config.data.width=320 --workdir runs/robustness_96
   python experiments/robustness.py --families city --seeds 0 --workdir runs/robustness_city
+  python experiments/robustness.py --config configs/synthetic_demo.py:transfer --workdir runs/transfer
 
 Every (family, seed) is one whole run of the config (default
 ``configs/synthetic_demo.py``, the demo's recipe) with
