@@ -115,7 +115,6 @@ def test_store_samples(tmp_path):
                                       [0, 0, 1]], rtol=1e-6)
 
 
-
 def test_store_samples_carry_the_records_moving_pixels_as_regions():
   """A store whose records have ``dynamic`` masks yields ``regions``, cropped from the padding."""
   from mono_vifi_jax.data import frame_store  # pylint: disable=import-outside-toplevel

@@ -101,15 +101,18 @@ def _resize_depth_nearest(depth: np.ndarray, height: int, width: int) -> np.ndar
   return np.asarray(Image.fromarray(depth, "F").resize((width, height), Image.NEAREST), np.float32)
 
 
+def _pad_to_depth_shape(split: FrameSplit, array: np.ndarray, dtype) -> np.ndarray:
+  """``array`` ``[h, w]`` zero-padded at the bottom and right to the split's ``depth_shape``."""
+  out = np.zeros(tuple(int(v) for v in split.depth_shape), dtype)
+  out[:array.shape[0], :array.shape[1]] = array
+  return out
+
+
 def _pad_depth(split: FrameSplit, depth: Optional[np.ndarray], t: int):
-  hd, wd = (int(v) for v in split.depth_shape)
-  out = np.zeros((hd, wd), np.float32)
   if depth is None:
     raise DataError(f"{split.name} sample {t}", "the centre frame has no ground truth although the "
                     "split has", "Rebuild the store so every centre frame has depth")
-  h, w = depth.shape
-  out[:h, :w] = depth
-  return out, np.array([h, w], np.int32)
+  return _pad_to_depth_shape(split, depth, np.float32), np.array(depth.shape, np.int32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,6 +289,4 @@ def _pad_dynamic(split: FrameSplit, dynamic, shape, t: int) -> np.ndarray:
     raise DataError(f"{split.name} sample {t}", f"its 'dynamic' mask is {dynamic.shape} but "
                     f"its depth is {tuple(shape)}", "Rebuild the store with the masks at the "
                     "ground truth's size")
-  out = np.zeros(tuple(int(v) for v in split.depth_shape), bool)
-  out[:dynamic.shape[0], :dynamic.shape[1]] = dynamic
-  return out
+  return _pad_to_depth_shape(split, dynamic, bool)

@@ -206,14 +206,11 @@ def store_samples(split, gts: Optional[List[np.ndarray]], height: int, width: in
   for batch in batching.eval_batches(split, height=height, width=width,
                                      global_batch_size=batch_size):
     for j in np.flatnonzero(batch["_mask"]):
-      if gts is not None:
-        gt = gts[i]
-      else:
-        hd, wd = (int(v) for v in batch["depth_hw"][j])
-        gt = batch["depth"][j, :hd, :wd]
+      # The store's own GT size (the padded maps are cropped to it); none without GT.
+      hd, wd = (int(v) for v in batch["depth_hw"][j]) if "depth_hw" in batch else (0, 0)
+      gt = batch["depth"][j, :hd, :wd] if gts is None else gts[i]
       sample = {"name": f"{i:05d}", "frames": batch["frames"][j], "depth": gt, "K": batch["K"][j]}
       if "dynamic" in batch:
-        hd, wd = (int(v) for v in batch["depth_hw"][j])
         dyn = batch["dynamic"][j, :hd, :wd]
         if dyn.shape == gt.shape:  # a replacing GT of another size has no regions
           sample["regions"] = {"static": ~dyn, "dynamic": dyn}
