@@ -92,6 +92,9 @@ FIELD_HELP = {
                            "world's own frames there, rendered for each sample; exact_targets "
                            "/ exact_inputs: those as the photometric targets / network inputs "
                            "only",
+    "loss.ground_weight": "not official: weight of the ground-plane bound, which penalises "
+                          "depth below the ground under the horizon of a level camera "
+                          "(losses.ground_bound_loss; 0: off)",
 
     "phases": "the run's stages by name, each {start, objective, lr, lr_scales, init, strides}, "
               "in the order of their start steps (mono_vifi_jax/trainer.py, Phase)",
@@ -189,6 +192,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.virtual_pose = "network"  # official; "interpolated": not official
   c.loss.sadc_mask = "official"  # "interior": not official
   c.loss.virtual_frames = "teacher"  # "exact", "exact_targets", "exact_inputs": not official
+  c.loss.ground_weight = 0.0  # not official: the ground-plane bound on depth (0: off)
 
   # The official run is one phase: the Mono-ViFI objective at optim.lr throughout.
   c.phases = ml_collections.ConfigDict({"main": phase("mono_vifi")})

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from mono_vifi_jax import warp
+from mono_vifi_jax import geometry, warp
 
 Array = jax.Array
 
@@ -26,6 +26,8 @@ MEAN_DISP_EPS = 1e-7
 LOG_EPS = 1e-7
 COUNT_EPS = 1e-8
 SMOOTHNESS_WEIGHT = 1e-3
+GROUND_BAND = 0.25  # bottom share of the rows whose median point height estimates the camera's
+GROUND_MARGIN_DEG = 2.0  # the bound holds on rays at least this far below the horizon
 
 
 def _float(x) -> Array:
@@ -269,3 +271,44 @@ def svdc_loss(depth_sf: Array, depth_mf: Array) -> Array:
     Scalar (batch mean).
   """
   return si_log_loss(depth_sf, depth_mf)
+
+
+def ground_bound_loss(depth: Array, inv_k: Array, band: float = GROUND_BAND,
+                      margin_deg: float = GROUND_MARGIN_DEG) -> Array:
+  """Depth beyond the ground plane, below the horizon (not official).
+
+  For a level camera (no pitch or roll) above a flat ground, a ray ``K⁻¹ [u, v, 1]``
+  with downward slope ``r = (K⁻¹ [u, v, 1])_y > 0`` meets the ground ``y = h``
+  (camera axes, y down; ``h`` the camera's height) at depth ``h / r``. Every point
+  on or above the ground that the ray sees is at most that far, so a predicted
+  point whose height below the camera ``y = depth · r`` exceeds ``h`` lies under
+  the ground. This is the error of the static-scene objective on objects that move
+  with the camera (their reprojections favour depth at infinity), and this loss
+  pulls such points up to the ground: per image, the mean over the rays at least
+  ``margin_deg`` below the horizon of ``max(0, ln y − ln h)``, then the batch mean.
+
+  ``h`` is unknown in the network's scale; it is estimated per image as the median
+  ``y`` of the bottom ``band`` of rows (mostly ground in driving footage), without
+  gradient. The loss is invariant to the depth's scale.
+
+  Args:
+    depth: ``[B, H, W, 1]`` positive depth (not disparity).
+    inv_k: ``[B, 4, 4]`` (or ``[B, 3, 3]``) inverse intrinsics in pixels at H×W.
+    band: the share of the rows, from the bottom, that estimates ``h``.
+    margin_deg: degrees below the horizon from which the bound applies.
+
+  Returns:
+    Scalar (batch mean).
+  """
+  depth = _drop_channel(_float(depth))
+  _, hh, _ = depth.shape
+  slope = geometry.backproject(jnp.ones_like(depth), inv_k)[..., 1]  # [B, H, W]
+  height = depth * slope
+  rows = max(1, int(round(band * hh)))
+  camera_height = lax.stop_gradient(
+      jnp.median(height[:, hh - rows:].reshape(height.shape[0], -1), axis=-1))
+  below = (slope > jnp.tan(jnp.deg2rad(margin_deg))).astype(depth.dtype)
+  excess = jax.nn.relu(jnp.log(jnp.maximum(height, LOG_EPS))
+                       - jnp.log(jnp.maximum(camera_height, LOG_EPS))[:, None, None])
+  per_image = jnp.sum(excess * below, axis=(1, 2)) / (jnp.sum(below, axis=(1, 2)) + COUNT_EPS)
+  return jnp.mean(per_image)

@@ -390,7 +390,7 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    smoothness_weight: float = 1e-3, virtual_targets: bool = True,
                    multi_frame: bool = True, virtual_pose: str = "network",
                    sadc_mask: str = "official", virtual_frames: str = "teacher",
-                   train: bool = True, data_shards: int = 1):
+                   ground_weight: float = 0.0, train: bool = True, data_shards: int = 1):
   """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
 
   Repeated network calls are stacked on a leading "call" axis and vmapped (see
@@ -432,6 +432,9 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       (and their affine views) only, the teacher's as the pose, encoder and
       fusion inputs; ``"exact_inputs"``: the other way round. The interpolator
       still gives the fusion's flows and mask.
+    ground_weight: weight of ``losses.ground_bound_loss`` on the standard view's
+      single- and multi-frame depths of the targets in the loss (not official;
+      0: off, and not computed). Its terms are ``ground/<term>``.
     train: BatchNorm on batch statistics (updating the running ones).
     data_shards: the number of devices the batch axis is sharded over; the
       networks then run data-parallel (``map_calls``).
@@ -580,6 +583,12 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
       terms[f"sadc/{x}"] = sadc[i]
 
   loss = loss_base + lamda * loss_dc
+  if ground_weight:  # 8. The ground-plane bound (not official) on the standard view's depths.
+    ground = jax.vmap(losses.ground_bound_loss, in_axes=(0, None))(
+        jnp.concatenate([depth_sf[:3], depth_mf]), inv_k)
+    for i, name in enumerate(BASE_TERMS[:6]):
+      terms[f"ground/{name}"] = ground[i]
+    loss = loss + ground_weight * jnp.sum(pick(ground, BASE_TERMS[:6]))
   terms.update({"loss": loss, "loss_base": loss_base, "loss_dc": loss_dc})
   outputs = {"disp/0": disp_sf[0], "disp_mf/0": disp_mf[0], "vfi/nt": tg_n_t, "vfi/pt": tg_p_t}
   new_stats = {"encoder": enc_stats, "pose_encoder": pose_stats}
@@ -588,8 +597,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 
 def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                      vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
-                     nets: Networks, smoothness_weight: float = 1e-3, train: bool = True,
-                     data_shards: int = 1, **unused):
+                     nets: Networks, smoothness_weight: float = 1e-3, ground_weight: float = 0.0,
+                     train: bool = True, data_shards: int = 1, **unused):
   """The monodepth2 objective on target t alone: ``base/sf_0`` of ``compute_losses``.
 
   Not part of the official recipe. Networks trained from scratch (the official
@@ -600,6 +609,7 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   (a−1, a0) and (a0, a1), the encoder and single-frame decoder on a0, the
   sources c−1 and c+1 reprojected into c0 with auto-masking and smoothness.
   The teacher is not used; the multi-frame decoder and fusion get no gradient.
+  ``ground_weight`` adds ``losses.ground_bound_loss`` of the depth (as ``compute_losses``).
 
   Returns:
     ``(loss, (new_batch_stats, terms, outputs))`` as ``compute_losses``, with the
@@ -626,11 +636,16 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   loss, parts = _base_term(disp, depth, c[:, 1], c[:, 0], c[:, 2], t_prev[0], t_next[0], None,
                            jax.random.split(rng, len(BASE_TERMS))[0], k=k, inv_k=inv_k,
                            smoothness_weight=smoothness_weight)
+  base, extra = loss, {}
+  if ground_weight:
+    extra["ground/sf_0"] = losses.ground_bound_loss(depth, inv_k)
+    loss = loss + ground_weight * extra["ground/sf_0"]
   # A health check of the pose network: mean |translation| (target -> next) per axis.
   abs_t = jnp.mean(jnp.abs(t_next[0][:, :3, 3]), axis=0)
-  terms = {"base/sf_0": loss, **{f"{part}/sf_0": v for part, v in parts.items()},
+  terms = {"base/sf_0": base, **{f"{part}/sf_0": v for part, v in parts.items()},
+           **extra,
            **{f"pose/abs_translation_{axis}": abs_t[i] for i, axis in enumerate("xyz")},
-           "loss": loss, "loss_base": loss, "loss_dc": jnp.zeros_like(loss)}
+           "loss": loss, "loss_base": base, "loss_dc": jnp.zeros_like(loss)}
   outputs = {"disp/0": disp}
   return loss, ({"encoder": enc_stats, "pose_encoder": pose_stats}, terms, outputs)
 

@@ -323,3 +323,52 @@ def test_check_grads_si_log_and_photometric():
     y = jnp.asarray(rng.uniform(0, 1, (1, 4, 5, 3)))
     check_grads(jax.jit(losses.photometric_error), (x, y), order=1, modes=("fwd", "rev"),
                 eps=1e-5)
+
+
+def _level_ground(h_px=16, w_px=24, fy=20.0, cy=7.5, height=1.5, far=50.0):
+  """Depth of a level camera ``height`` above a flat ground (rows above the horizon at
+  ``far``), and its inverse intrinsics."""
+  k = np.array([[20.0, 0, 12.0, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)
+  slope = (np.arange(h_px, dtype=np.float64)[:, None] - cy) / fy * np.ones((1, w_px))
+  depth = np.where(slope > 0, height / np.maximum(slope, 1e-9), far)
+  depth = np.minimum(depth, far).astype(np.float32)[None, ..., None]
+  return depth, np.linalg.inv(k)[None].astype(np.float32), slope
+
+
+def test_ground_bound_is_zero_on_and_above_the_ground_and_scale_invariant():
+  depth, inv_k, slope = _level_ground()
+  # Objects standing on the ground (nearer than it) cost nothing either.
+  nearer = depth.copy()
+  nearer[0, 9:13, 4:10] = nearer[0, 12, 4:10]  # a box whose foot is at row 12
+  for d in (depth, nearer, 7.0 * nearer):
+    assert float(losses.ground_bound_loss(d, inv_k)) < 1e-6
+
+
+def test_ground_bound_hand_computed():
+  depth, inv_k, slope = _level_ground()
+  below = int(np.sum(slope > np.tan(np.deg2rad(losses.GROUND_MARGIN_DEG))))
+  far = depth.copy()
+  far[0, 10, 5] *= math.e        # ln excess 1
+  far[0, 11, 6:8] *= math.e ** 2  # ln excess 2, two pixels
+  far[0, 8, 3] *= math.e         # 0.5 row below the horizon: inside the margin, free
+  expected = (1 + 2 * 2) / below
+  np.testing.assert_allclose(float(losses.ground_bound_loss(far, inv_k)), expected, rtol=1e-5)
+  # The batch mean; a camera twice as high (its own band says so) changes nothing.
+  both = np.concatenate([far, 2.0 * depth])
+  np.testing.assert_allclose(float(losses.ground_bound_loss(both, np.concatenate([inv_k] * 2))),
+                             expected / 2, rtol=1e-5)
+
+
+def test_ground_bound_pulls_only_the_points_below_the_ground():
+  depth, inv_k, _ = _level_ground()
+  scene = depth.copy()
+  scene[0, :12] *= 0.9  # above the bottom band (rows 12-15, the ground): nearer than the ground
+  scene[0, 10, 5] *= 3.0  # under the ground
+  scene[0, 12, 8] *= 0.5  # in the band, nearer than the ground
+  grad = np.array(jax.grad(lambda d: losses.ground_bound_loss(d, inv_k))(jnp.asarray(scene)))
+  assert grad[0, 10, 5, 0] > 0  # decreasing the too-far depth lowers the loss
+  assert grad[0, 12, 8, 0] == 0
+  grad[0, 10, 5, 0] = 0
+  # Nothing else above the band (the band's points on the ground sit at the bound, up
+  # to rounding).
+  np.testing.assert_array_equal(grad[0, :12], 0)

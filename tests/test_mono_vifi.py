@@ -374,6 +374,29 @@ def test_ablation_options_leave_their_terms_out_of_the_loss(inputs, eval_no_affi
     mono_vifi.loss_selection(multi_frame=False, use_affine=True)
 
 
+def test_ground_weight_adds_the_ground_bound_of_the_standard_views_depths(inputs,
+                                                                          eval_no_affine):
+  """``ground_weight`` (not official) adds its terms, ``losses.ground_bound_loss`` of each
+  target's single- and multi-frame depth, to the loss and leaves the others alone."""
+  (_, (_, want, _)), _, _ = eval_no_affine
+  fn = jax.jit(functools.partial(mono_vifi.compute_losses, nets=sf.nets(), use_affine=False,
+                                 train=False, ground_weight=0.5))
+  loss, (_, terms, outputs) = sf.to_numpy(fn(*inputs))
+  assert not any(k.startswith("ground/") for k in want)
+  _assert_terms({k: v for k, v in terms.items() if k in want and not k.startswith("loss")},
+                {k: v for k, v in want.items() if not k.startswith("loss")})
+  names = [f"{kind}_{x}" for kind in ("sf", "mf") for x in mono_vifi.TARGETS]
+  assert sorted(k for k in terms if k.startswith("ground/")) == sorted(f"ground/{n}" for n in names)
+  _, inv_k = mono_vifi._intrinsics(inputs[3])  # pylint: disable=protected-access
+  for key, name in (("disp/0", "sf_0"), ("disp_mf/0", "mf_0")):
+    depth = geometry.disp_to_depth(jnp.asarray(outputs[key]))[1]
+    assert sf.rel_err(terms[f"ground/{name}"], losses.ground_bound_loss(depth, inv_k)) <= TERM_TOL
+  ground = sum(np.float64(terms[f"ground/{n}"]) for n in names)
+  assert ground > 0  # random networks put points under the ground
+  np.testing.assert_allclose(loss, terms["loss_base"] + 0.2 * terms["loss_dc"] + 0.5 * ground,
+                             rtol=1e-5)
+
+
 def test_intrinsics_inverse_is_numpy_pinv():
   """compute_losses builds K⁻¹ with jnp's pinv; the dataset's inv_K is numpy's."""
   k3 = sf.batch()["K"]

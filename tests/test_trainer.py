@@ -307,6 +307,16 @@ def test_loss_options_pass_the_virtual_frames_and_refuse_an_unknown_one():
     trainer.loss_options(c)
 
 
+def test_loss_options_pass_the_ground_weight_and_refuse_a_negative_one():
+  c = synthetic_demo.get_config()
+  assert trainer.loss_options(c)["objective_options"]["ground_weight"] == 0.0  # off
+  c.loss.ground_weight = 0.1
+  assert trainer.loss_options(c)["objective_options"]["ground_weight"] == 0.1
+  c.loss.ground_weight = -0.1
+  with pytest.raises(ValueError, match="config.loss.ground_weight must be >= 0"):
+    trainer.loss_options(c)
+
+
 def test_loss_options_pass_the_sadc_mask_and_refuse_an_unknown_one():
   c = synthetic_demo.get_config()
   assert trainer.loss_options(c)["objective_options"]["sadc_mask"] == "official"
