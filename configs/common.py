@@ -243,16 +243,13 @@ def from_scratch(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 def transfer(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """``from_scratch``'s recipe for footage it was not tuned on (in place; returned): its
-  teacher pre-trained with the official time reversal, without the affine branch (not
-  official), and 250 steps of the Mono-ViFI phase instead of 100 (650 in all; 14 min at
-  64×192 on a 2-core CPU). On the synthetic world families at 64×192 the first two gave
-  the best depth measured, held-out and tuning families alike, but multi-frame above
-  single-frame in five of six van and plain runs; the longer phase improves both models
-  and narrows that gap (docs/robustness.md, "Two knobs" and "A longer Mono-ViFI phase").
-  Its teacher learns little flow, so it does not beat frame averaging by 1 dB."""
+  teacher pre-trained with the official time reversal, and without the affine branch
+  (not official). On the synthetic world families at 64×192 it gave the best depth
+  measured, held-out and tuning families alike, with multi-frame above single-frame
+  by up to 0.015 in five of six van and plain runs (docs/robustness.md, "Two knobs");
+  its teacher learns little flow, so it does not beat frame averaging by 1 dB."""
   c.teacher.pretrain_time_reversal = True
   c.loss.use_affine = False
-  c.optim.total_steps = 650
   return c
 
 

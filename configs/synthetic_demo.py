@@ -17,7 +17,7 @@ Mono-ViFI objective at the official lr 1e-4 (``common.from_scratch``; docs/demo.
 
 ``configs/synthetic_demo.py:transfer`` is the recipe that transferred best to the
 world families it was not tuned on (``common.transfer``: the teacher's official
-time reversal, no affine branch, 250 Mono-ViFI steps; docs/robustness.md).
+time reversal, no affine branch; docs/robustness.md).
 """
 
 from configs import common

@@ -55,18 +55,16 @@ def test_vfi_configs_load(variant):
   assert c.model.size in ("large", "small")
 
 
-def test_the_transfer_variants_differ_from_their_recipes_in_teacher_affine_branch_and_steps():
+def test_the_transfer_variants_differ_from_their_recipes_in_the_teacher_and_the_affine_branch():
   """configs/synthetic_demo.py:transfer and configs/folder.py:scratch_transfer are the from-scratch
-  recipes with the teacher's official time reversal, without the affine branch and with a
-  Mono-ViFI phase of 250 steps, nothing else."""
+  recipes with the teacher's official time reversal and without the affine branch, nothing else."""
   from configs import folder, synthetic_demo  # pylint: disable=import-outside-toplevel
   for base, variant in ((synthetic_demo.get_config(), synthetic_demo.get_config("transfer")),
                         (folder.get_config("scratch"), folder.get_config("scratch_transfer"))):
     a, b = cli.config_fields(base), cli.config_fields(variant)
     assert {k for k in a if a[k] != b[k]} == {"name", "teacher.pretrain_time_reversal",
-                                              "loss.use_affine", "optim.total_steps"}
+                                              "loss.use_affine"}
     assert b["teacher.pretrain_time_reversal"] and not b["loss.use_affine"]
-    assert b["optim.total_steps"] - variant.phases.main.start == 250  # the base's: 100
     assert b["name"] == a["name"] + "_transfer"
   with pytest.raises(ValueError, match="unknown synthetic_demo config 'transfers'"):
     synthetic_demo.get_config("transfers")
