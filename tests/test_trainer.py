@@ -166,13 +166,15 @@ def test_resume_refuses_a_different_config(tmp_path):
 def test_a_workdir_older_than_a_field_resumes_while_it_holds_the_old_value(tmp_path):
   old = {"loss": {"lamda": 0.2}, "phases": {"warmup": {"start": 0}, "main": {"start": 4}}}
   ckpt_lib.save_config(str(tmp_path), old)
-  same = {"loss": {"lamda": 0.2, "virtual_pose": "network"},
+  same = {"loss": {"lamda": 0.2, "virtual_pose": "network", "ground_weight": 0.0},
           "model": {"init_pose_keep_kernel": False},
           "phases": {"warmup": {"start": 0, "strides": (1,)}, "main": {"start": 4, "strides": [1]}}}
   assert ckpt_lib.config_changes(str(tmp_path), same) == {}
   with pytest.raises(ValueError, match=r"loss\.virtual_pose: None -> 'interpolated'"):
     ckpt_lib.config_changes(str(tmp_path), {**same, "loss": {"lamda": 0.2,
                                                              "virtual_pose": "interpolated"}})
+  with pytest.raises(ValueError, match=r"loss\.ground_weight: None -> 0\.1"):
+    ckpt_lib.config_changes(str(tmp_path), {**same, "loss": {"lamda": 0.2, "ground_weight": 0.1}})
   with pytest.raises(ValueError, match=r"phases\.main\.strides: None -> \[1, 2\]"):
     ckpt_lib.config_changes(str(tmp_path), {**same, "phases": {
         "warmup": {"start": 0}, "main": {"start": 4, "strides": (1, 2)}}})
