@@ -149,8 +149,10 @@ def probe(workdir: str, *, step: int = 0, batches: int = 6, seed: int = 7, init:
   for field, value in (("virtual_pose", virtual_pose), ("sadc_mask", sadc_mask)):
     if value:
       config.loss[field] = value
-    elif field not in config.loss:
-      config.loss[field] = ckpt_lib.ADDED_FIELDS[f"loss.{field}"]
+  for key, value in ckpt_lib.ADDED_FIELDS.items():  # a run older than a loss field ran its old value
+    section, _, field = key.partition(".")
+    if section == "loss" and field not in config.loss:
+      config.loss[field] = value
   if not config.loss.use_affine:
     raise ValueError(f"{workdir}: the run has loss.use_affine=False; the probe needs the affine views")
   options = trainer.loss_options(config)

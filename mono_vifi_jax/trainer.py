@@ -249,7 +249,7 @@ def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
   if config.loss.virtual_frames not in mono_vifi.VIRTUAL_FRAMES:
     raise ValueError(f"config.loss.virtual_frames must be one of {mono_vifi.VIRTUAL_FRAMES}, "
                      f"got {config.loss.virtual_frames!r}")
-  ground_weight = float(config.loss.get("ground_weight", 0.0))  # absent from older configs
+  ground_weight = float(config.loss.ground_weight)
   if ground_weight < 0:
     raise ValueError(f"config.loss.ground_weight must be >= 0 (0: off), got {ground_weight}")
   return {"lamda": config.loss.lamda, "use_affine": config.loss.use_affine,
