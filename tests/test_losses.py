@@ -336,7 +336,7 @@ def _level_ground(h_px=16, w_px=24, fy=20.0, cy=7.5, height=1.5, far=50.0):
 
 
 def test_ground_bound_is_zero_on_and_above_the_ground_and_scale_invariant():
-  depth, inv_k, slope = _level_ground()
+  depth, inv_k, _ = _level_ground()
   # Objects standing on the ground (nearer than it) cost nothing either.
   nearer = depth.copy()
   nearer[0, 9:13, 4:10] = nearer[0, 12, 4:10]  # a box whose foot is at row 12
