@@ -95,6 +95,9 @@ FIELD_HELP = {
     "loss.ground_weight": "not official: weight of the ground-plane bound, which penalises "
                           "depth below the ground under the horizon of a level camera "
                           "(losses.ground_bound_loss; 0: off)",
+    "loss.photometric_levels": "not official: image-pyramid levels each photometric term "
+                               "averages (the full size and 2^l average-pooled; 1: off, "
+                               "the official term)",
 
     "phases": "the run's stages by name, each {start, objective, lr, lr_scales, init, strides}, "
               "in the order of their start steps (mono_vifi_jax/trainer.py, Phase)",
@@ -193,6 +196,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.sadc_mask = "official"  # "interior": not official
   c.loss.virtual_frames = "teacher"  # "exact", "exact_targets", "exact_inputs": not official
   c.loss.ground_weight = 0.0  # not official: the ground-plane bound on depth (0: off)
+  c.loss.photometric_levels = 1  # not official: image-pyramid levels of the photometric term
 
   # The official run is one phase: the Mono-ViFI objective at optim.lr throughout.
   c.phases = ml_collections.ConfigDict({"main": phase("mono_vifi")})

@@ -79,7 +79,8 @@ HISTORY_FILE = "config_history.jsonl"
 # one resumes when the current config holds that value.
 ADDED_FIELDS = {"phases.*.strides": [1], "model.init_pose_keep_kernel": False,
                 "loss.virtual_pose": "network", "loss.sadc_mask": "official",
-                "loss.virtual_frames": "teacher", "loss.ground_weight": 0.0}
+                "loss.virtual_frames": "teacher", "loss.ground_weight": 0.0,
+                "loss.photometric_levels": 1}
 
 
 def _portable(value: Any, workdir: str) -> Any:

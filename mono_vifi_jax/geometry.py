@@ -154,6 +154,35 @@ def _as_4x4(m: Array) -> Array:
   return out.at[..., :rows, :cols].set(m)
 
 
+def pooled_intrinsics(k: Array, inv_k: Array, factor: int):
+  """The intrinsics of an image average-pooled by ``factor`` (``warp.average_pool``).
+
+  Coarse pixel ``(x_c, y_c)`` covers fine pixels ``f·x_c … f·x_c + f − 1``, so its
+  centre is at ``x_f = f·x_c + (f − 1)/2`` (likewise y), with the integer-centre
+  convention of ``backproject``. With ``A`` that maps fine to coarse pixels
+  (``x_c = x_f / f − (f − 1)/(2f)``), ``K_c = A K`` and ``K_c⁻¹ = K⁻¹ A⁻¹``.
+
+  Args:
+    k: ``[..., 4, 4]`` intrinsics in pixels of the fine image.
+    inv_k: ``[..., 4, 4]`` their inverse.
+    factor: the integer pooling factor (1: unchanged).
+
+  Returns:
+    ``(k_c, inv_k_c)``, ``[..., 4, 4]`` each.
+  """
+  if factor == 1:
+    return k, inv_k
+  f = float(factor)
+  shift = (f - 1.0) / 2.0
+  a = jnp.array([[1 / f, 0, -shift / f, 0], [0, 1 / f, -shift / f, 0],
+                 [0, 0, 1, 0], [0, 0, 0, 1]], jnp.float32)
+  a_inv = jnp.array([[f, 0, shift, 0], [0, f, shift, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+                    jnp.float32)
+  k, inv_k = _float(k), _float(inv_k)
+  return (jnp.matmul(a.astype(k.dtype), k, precision=_HIGHEST),
+          jnp.matmul(inv_k, a_inv.astype(inv_k.dtype), precision=_HIGHEST))
+
+
 def backproject(depth: Array, inv_k: Array) -> Array:
   """Lifts every pixel to a 3-D camera point: ``X = depth * K^-1 [u, v, 1]^T``.
 

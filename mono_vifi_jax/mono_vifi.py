@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mono_vifi_jax import affine, geometry, intrinsics, losses, xla_options
+from mono_vifi_jax import affine, geometry, intrinsics, losses, warp, xla_options
 from mono_vifi_jax.models import backbones
 from mono_vifi_jax.models import ifrnet
 from mono_vifi_jax.models import layers
@@ -377,11 +377,40 @@ def virtual_pose_mix(embt: float = EMBT) -> np.ndarray:
 
 
 def _base_term(disp, depth, target, src_prev, src_next, pose_prev, pose_next, mask, key, *,
-               k, inv_k, smoothness_weight):
-  """One ``compute_losses_base``: both sources reprojected into the target."""
+               k, inv_k, smoothness_weight, photometric_levels: int = 1):
+  """One ``compute_losses_base``: both sources reprojected into the target.
+
+  With ``photometric_levels`` L > 1 (not official) the photometric term is the mean
+  of L auto-masked minimum reprojection errors: the full-size one, and at level
+  l = 1 … L−1 the same with the target, sources, depth and mask average-pooled by
+  2^l and the intrinsics to match (``geometry.pooled_intrinsics``), so that the
+  coarse levels see motions 2^l times smaller in pixels. Level 0 is the official
+  term bit for bit; its tie-break noise comes from ``key``, level l's from
+  ``fold_in(key, l)``. The smoothness stays at full size. ``terms["photometric"]``
+  is the mean, ``terms["photometric_level<l>"]`` each coarse level.
+  """
   warped = [geometry.reproject(src_prev, depth, k, inv_k, pose_prev),
             geometry.reproject(src_next, depth, k, inv_k, pose_next)]
-  return losses.base_loss(disp, target, warped, [src_prev, src_next], key, mask, smoothness_weight)
+  loss, terms = losses.base_loss(disp, target, warped, [src_prev, src_next], key, mask,
+                                 smoothness_weight)
+  if photometric_levels == 1:
+    return loss, terms
+  photos = [terms["photometric"]]
+  for level in range(1, photometric_levels):
+    f = 2 ** level
+    k_l, inv_k_l = geometry.pooled_intrinsics(k, inv_k, f)
+    tgt_l, prev_l, next_l, depth_l = (warp.average_pool(x, f) for x in
+                                      (target, src_prev, src_next, depth))
+    mask_l = None if mask is None else warp.average_pool(mask, f)
+    warped_l = [geometry.reproject(prev_l, depth_l, k_l, inv_k_l, pose_prev),
+                geometry.reproject(next_l, depth_l, k_l, inv_k_l, pose_next)]
+    photo_l, _ = losses.min_reprojection_loss(tgt_l, warped_l, [prev_l, next_l],
+                                              jax.random.fold_in(key, level), mask_l)
+    terms[f"photometric_level{level}"] = photo_l
+    photos.append(photo_l)
+  photo = sum(photos) / photometric_levels
+  terms["photometric"] = photo
+  return photo + smoothness_weight * terms["smoothness"], terms
 
 
 def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
@@ -390,7 +419,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                    smoothness_weight: float = 1e-3, virtual_targets: bool = True,
                    multi_frame: bool = True, virtual_pose: str = "network",
                    sadc_mask: str = "official", virtual_frames: str = "teacher",
-                   ground_weight: float = 0.0, train: bool = True, data_shards: int = 1):
+                   ground_weight: float = 0.0, photometric_levels: int = 1,
+                   train: bool = True, data_shards: int = 1):
   """The total loss and every term, for the three targets t, t−½ (nt) and t+½ (pt).
 
   Repeated network calls are stacked on a leading "call" axis and vmapped (see
@@ -435,6 +465,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     ground_weight: weight of ``losses.ground_bound_loss`` on the standard view's
       single- and multi-frame depths of the targets in the loss (not official;
       0: off, and not computed). Its terms are ``ground/<term>``.
+    photometric_levels: the number of image-pyramid levels each photometric
+      term averages (not official; 1: the official full-size term; ``_base_term``).
     train: BatchNorm on batch statistics (updating the running ones).
     data_shards: the number of devices the batch axis is sharded over; the
       networks then run data-parallel (``map_calls``).
@@ -549,7 +581,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
     depths.append(depth_sf[3:])
   n_base = len(targets)
 
-  base = functools.partial(_base_term, k=k, inv_k=inv_k, smoothness_weight=smoothness_weight)
+  base = functools.partial(_base_term, k=k, inv_k=inv_k, smoothness_weight=smoothness_weight,
+                           photometric_levels=photometric_levels)
   base_values, base_parts = jax.vmap(base)(
       jnp.concatenate(disps), jnp.concatenate(depths), jnp.stack(targets),
       jnp.stack([s[0] for s in srcs]), jnp.stack([s[1] for s in srcs]),
@@ -598,7 +631,8 @@ def compute_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
 def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
                      vfi_variables: Mapping[str, Any], batch: Batch, rng: Array, *,
                      nets: Networks, smoothness_weight: float = 1e-3, ground_weight: float = 0.0,
-                     train: bool = True, data_shards: int = 1, **unused):
+                     photometric_levels: int = 1, train: bool = True, data_shards: int = 1,
+                     **unused):
   """The monodepth2 objective on target t alone: ``base/sf_0`` of ``compute_losses``.
 
   Not part of the official recipe. Networks trained from scratch (the official
@@ -609,7 +643,9 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   (a−1, a0) and (a0, a1), the encoder and single-frame decoder on a0, the
   sources c−1 and c+1 reprojected into c0 with auto-masking and smoothness.
   The teacher is not used; the multi-frame decoder and fusion get no gradient.
-  ``ground_weight`` adds ``losses.ground_bound_loss`` of the depth (as ``compute_losses``).
+  ``ground_weight`` adds ``losses.ground_bound_loss`` of the depth, and
+  ``photometric_levels`` averages the photometric term over an image pyramid (both as
+  ``compute_losses``).
 
   Returns:
     ``(loss, (new_batch_stats, terms, outputs))`` as ``compute_losses``, with the
@@ -635,7 +671,8 @@ def monocular_losses(params: Mapping[str, Any], batch_stats: Mapping[str, Any],
   depth = geometry.disp_to_depth(disp)[1]
   loss, parts = _base_term(disp, depth, c[:, 1], c[:, 0], c[:, 2], t_prev[0], t_next[0], None,
                            jax.random.split(rng, len(BASE_TERMS))[0], k=k, inv_k=inv_k,
-                           smoothness_weight=smoothness_weight)
+                           smoothness_weight=smoothness_weight,
+                           photometric_levels=photometric_levels)
   base, extra = loss, {}
   if ground_weight:
     extra["ground/sf_0"] = losses.ground_bound_loss(depth, inv_k)

@@ -252,6 +252,14 @@ def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
   ground_weight = float(config.loss.ground_weight)
   if ground_weight < 0:
     raise ValueError(f"config.loss.ground_weight must be >= 0 (0: off), got {ground_weight}")
+  levels = config.loss.photometric_levels
+  if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
+    raise ValueError(f"config.loss.photometric_levels must be an integer >= 1 (1: off), got "
+                     f"{levels!r}")
+  pooled = 2 ** (levels - 1)
+  if config.data.height % pooled or config.data.width % pooled:
+    raise ValueError(f"config.loss.photometric_levels={levels} pools by {pooled}, which does not "
+                     f"divide the image size {config.data.height}x{config.data.width}")
   return {"lamda": config.loss.lamda, "use_affine": config.loss.use_affine,
           "smoothness_weight": config.loss.smoothness_weight,
           "objective_options": {"virtual_targets": config.loss.virtual_targets,
@@ -259,7 +267,8 @@ def loss_options(config: ml_collections.ConfigDict) -> Dict[str, Any]:
                                 "virtual_pose": config.loss.virtual_pose,
                                 "sadc_mask": config.loss.sadc_mask,
                                 "virtual_frames": config.loss.virtual_frames,
-                                "ground_weight": ground_weight}}
+                                "ground_weight": ground_weight,
+                                "photometric_levels": levels}}
 
 
 # ---------------------------------------------------------------------------

@@ -325,6 +325,17 @@ def _resize_bilinear_gather(x: Array, size: Tuple[int, int], align_corners: bool
   return jnp.take(rows, x0, axis=2) * (1 - lx) + jnp.take(rows, x1, axis=2) * lx
 
 
+def average_pool(x: Array, factor: int) -> Array:
+  """``[B, H, W, C] -> [B, H/f, W/f, C]``: the mean of each ``f × f`` block
+  (``F.avg_pool2d(x, f)``; H and W must be multiples of ``f``)."""
+  if factor == 1:
+    return x
+  b, h, w, c = x.shape
+  if h % factor or w % factor:
+    raise ValueError(f"average_pool: {h}x{w} is not a multiple of the factor {factor}")
+  return jnp.mean(x.reshape(b, h // factor, factor, w // factor, factor, c), axis=(2, 4))
+
+
 def upsample_nearest(x: Array, factor: int = 2) -> Array:
   """Nearest upsampling by an integer factor (``F.interpolate(scale_factor=s)``).
 

@@ -362,3 +362,27 @@ def test_transform_inverse_pair(invert):
   b = geo.transformation_from_parameters(aa, trans, invert=not invert)
   np.testing.assert_allclose(jnp.matmul(a, b, precision="highest"),
                              np.broadcast_to(np.eye(4), (3, 4, 4)), atol=2e-6)
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_pooled_intrinsics_project_to_the_coarse_pixel_centres(factor):
+  """A point seen at fine pixel x_f is at the coarse pixel whose block it falls in, at
+  x_c = (x_f - (f - 1) / 2) / f; the pooled K and K^-1 stay inverse."""
+  k = K_KITTI.copy()
+  k[0] *= 64
+  k[1] *= 32
+  k = jnp.asarray(k)[None]
+  inv_k = jnp.linalg.inv(k)
+  k_c, inv_k_c = geo.pooled_intrinsics(k, inv_k, factor)
+  np.testing.assert_allclose(np.asarray(k_c @ inv_k_c)[0], np.eye(4), atol=1e-6)
+  points = jnp.asarray([[3.0, -1.0, 10.0], [0.5, 2.0, 4.0]], jnp.float32).reshape(1, 1, 2, 3)
+  eye = jnp.eye(4)[None]
+  fine = np.asarray(geo.project(points, k, eye))
+  coarse = np.asarray(geo.project(points, k_c, eye))
+  np.testing.assert_allclose(coarse, (fine - (factor - 1) / 2) / factor, rtol=1e-5, atol=1e-5)
+  # The centre of coarse pixel (0, 0) backprojects onto the centre of fine block (0..f-1).
+  ray_c = np.asarray(geo.backproject(jnp.ones((1, 1, 1)), inv_k_c))[0, 0, 0]
+  ray_f = np.asarray(inv_k)[0, :3, :3] @ np.array([(factor - 1) / 2, (factor - 1) / 2, 1.0])
+  np.testing.assert_allclose(ray_c, ray_f, rtol=1e-6, atol=1e-6)
+  same = geo.pooled_intrinsics(k, inv_k, 1)
+  assert same[0] is k and same[1] is inv_k

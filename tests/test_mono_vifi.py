@@ -644,3 +644,55 @@ def test_picking_calls_is_slicing_and_its_gradient_is_pads():
   np.testing.assert_allclose(jax.grad(f)(x), want, rtol=1e-6)
   prims = {e.primitive.name for e in jax.make_jaxpr(jax.grad(f))(x).jaxpr.eqns}
   assert not prims & {"gather", "scatter-add", "scatter_add", "scatter"}, prims
+
+
+@pytest.mark.parametrize("levels", [2, 3])
+def test_photometric_levels_average_the_term_over_an_image_pyramid(levels):
+  """``photometric_levels`` (not official): level 0 is the official term, level l the same
+  on 2^l-block means of the images, depth and mask with the intrinsics of the pooled
+  pixel grid (hand-built here); the term is their mean, the smoothness stays full size."""
+  rng = np.random.default_rng(3)
+  b, h, w = 2, 16, 32
+  img = lambda: jnp.asarray(rng.uniform(size=(b, h, w, 3)), jnp.float32)
+  target, prev, nxt = img(), img(), img()
+  disp = jnp.asarray(rng.uniform(0.05, 0.5, size=(b, h, w, 1)), jnp.float32)
+  depth = geometry.disp_to_depth(disp)[1]
+  mask = jnp.asarray(rng.uniform(size=(b, h, w, 1)) > 0.2, jnp.float32)
+  k_np = np.array([[0.58 * w, 0, 0.5 * w, 0], [0, 1.92 * h, 0.5 * h, 0], [0, 0, 1, 0],
+                   [0, 0, 0, 1]], np.float32)
+  k = jnp.asarray(np.stack([k_np] * b))
+  inv_k = jnp.asarray(np.linalg.inv(k))
+  pose = lambda tz: jnp.asarray(np.stack([np.eye(4)] * b), jnp.float32).at[:, 2, 3].set(tz)
+  key = jax.random.PRNGKey(0)
+  args = (disp, depth, target, prev, nxt, pose(0.02), pose(-0.02), mask, key)
+  official, official_terms = mono_vifi._base_term(*args, k=k, inv_k=inv_k,
+                                                  smoothness_weight=1e-3)
+  got, terms = mono_vifi._base_term(*args, k=k, inv_k=inv_k, smoothness_weight=1e-3,
+                                    photometric_levels=levels)
+
+  def pool(x, f):
+    x = np.asarray(x)
+    return jnp.asarray(x.reshape(b, h // f, f, w // f, f, x.shape[-1]).mean(axis=(2, 4)))
+
+  photos = [official_terms["photometric"]]
+  for level in range(1, levels):
+    f = 2 ** level
+    kc = k_np.copy()
+    kc[:2, :2] /= f
+    kc[:2, 2] = (k_np[:2, 2] - (f - 1) / 2) / f
+    kc_b = jnp.asarray(np.stack([kc] * b))
+    inv_kc = jnp.asarray(np.linalg.inv(kc_b))
+    t_l, p_l, n_l, d_l, m_l = (pool(x, f) for x in (target, prev, nxt, depth, mask))
+    warped = [geometry.reproject(p_l, d_l, kc_b, inv_kc, pose(0.02)),
+              geometry.reproject(n_l, d_l, kc_b, inv_kc, pose(-0.02))]
+    want, _ = losses.min_reprojection_loss(t_l, warped, [p_l, n_l],
+                                           jax.random.fold_in(key, level), m_l)
+    np.testing.assert_allclose(terms[f"photometric_level{level}"], want, rtol=1e-5, atol=1e-6)
+    photos.append(want)
+  photo = sum(photos) / levels
+  np.testing.assert_allclose(terms["photometric"], photo, rtol=1e-5)
+  np.testing.assert_array_equal(terms["smoothness"], official_terms["smoothness"])
+  np.testing.assert_allclose(got, photo + 1e-3 * official_terms["smoothness"], rtol=1e-5)
+  assert float(official) == float(official_terms["photometric"]
+                                  + 1e-3 * official_terms["smoothness"])
+  assert set(terms) == set(official_terms) | {f"photometric_level{l}" for l in range(1, levels)}

@@ -337,3 +337,19 @@ def test_loss_options_pass_the_virtual_pose_and_refuse_an_unknown_one():
   c.loss.virtual_pose = "exact"
   with pytest.raises(ValueError, match="config.loss.virtual_pose must be one of"):
     trainer.loss_options(c)
+
+
+def test_loss_options_pass_the_photometric_levels_and_refuse_bad_ones():
+  c = synthetic_demo.get_config()
+  assert trainer.loss_options(c)["objective_options"]["photometric_levels"] == 1  # official
+  c.loss.photometric_levels = 3
+  assert trainer.loss_options(c)["objective_options"]["photometric_levels"] == 3
+  for bad in (0, -1, True):
+    c = synthetic_demo.get_config()
+    c.loss.photometric_levels = bad
+    with pytest.raises(ValueError, match="config.loss.photometric_levels must be an integer"):
+      trainer.loss_options(c)
+  c = synthetic_demo.get_config()
+  c.loss.photometric_levels = 8  # pools 64x192 by 128
+  with pytest.raises(ValueError, match="pools by 128, which does not divide the image size 64x192"):
+    trainer.loss_options(c)

@@ -229,3 +229,15 @@ def test_check_size():
   warp.check_size((192, 640))
   with pytest.raises(ValueError, match=r"\(190, 640\).*multiples of 32"):
     warp.check_size((190, 640))
+
+
+def test_average_pool_is_torch_avg_pool2d_and_refuses_a_non_multiple(rng):
+  x = rng.standard_normal((2, 8, 12, 3)).astype(np.float32)
+  want = to_nhwc(F.avg_pool2d(to_nchw(x), 4))
+  np.testing.assert_allclose(np.asarray(warp.average_pool(jnp.asarray(x), 4)), want, atol=1e-6)
+  hand = np.arange(16, dtype=np.float32).reshape(1, 4, 4, 1)
+  np.testing.assert_array_equal(np.asarray(warp.average_pool(jnp.asarray(hand), 2))[0, ..., 0],
+                                [[2.5, 4.5], [10.5, 12.5]])
+  assert warp.average_pool(jnp.asarray(x), 1) is not None
+  with pytest.raises(ValueError, match="not a multiple of the factor 8"):
+    warp.average_pool(jnp.asarray(x), 8)
