@@ -397,6 +397,28 @@ def test_ground_weight_adds_the_ground_bound_of_the_standard_views_depths(inputs
                              rtol=1e-5)
 
 
+def test_photometric_levels_change_only_the_photometric_terms(inputs, eval_no_affine):
+  """With ``photometric_levels`` (not official) every base term's photometric part is the
+  mean of its levels, level 0 being the official one; the rest of the objective is as it was."""
+  (_, (_, want, _)), _, _ = eval_no_affine
+  fn = jax.jit(functools.partial(mono_vifi.compute_losses, nets=sf.nets(), use_affine=False,
+                                 train=False, photometric_levels=2))
+  loss, (_, terms, _) = sf.to_numpy(fn(*inputs))
+  names = [n for n in mono_vifi.BASE_TERMS if f"base/{n}" in want]
+  assert sorted(k for k in terms if k.startswith("photometric_level1/")) == sorted(
+      f"photometric_level1/{n}" for n in names)
+  for n in names:
+    assert sf.rel_err(terms[f"photometric/{n}"],
+                      (np.float64(want[f"photometric/{n}"]) + terms[f"photometric_level1/{n}"]) / 2
+                      ) <= TERM_TOL
+    assert sf.rel_err(terms[f"base/{n}"], np.float64(want[f"base/{n}"])
+                      - want[f"photometric/{n}"] + terms[f"photometric/{n}"]) <= TERM_TOL
+  unchanged = {k: v for k, v in want.items()
+               if not k.startswith(("loss", "base/", "photometric/"))}
+  _assert_terms({k: terms[k] for k in unchanged}, unchanged)
+  np.testing.assert_allclose(loss, terms["loss_base"] + 0.2 * terms["loss_dc"], rtol=1e-5)
+
+
 def test_intrinsics_inverse_is_numpy_pinv():
   """compute_losses builds K⁻¹ with jnp's pinv; the dataset's inv_K is numpy's."""
   k3 = sf.batch()["K"]
