@@ -40,6 +40,7 @@ PICTURES_DIR = "pictures"
 VFI_DIR = "vfi"
 RESULTS_FILE = "results.json"
 BENCHMARKS_FILE = "benchmarks.json"  # the config.evals.benchmarks tables at the end
+DEPTH_BINS_FILE = "depth_bins.json"  # the trained models' Abs Rel by GT depth (by_depth)
 
 
 def teacher_config(config: ml_collections.ConfigDict, workdir: str,
@@ -203,6 +204,16 @@ class TestSetEvaluator:
     return protocols.evaluate_split(self.protocol, list(disps), self.gts, self.regions[region],
                                     ratio_from="full")
 
+  def by_depth(self, disps: Mapping[str, np.ndarray]) -> Dict[str, Any]:
+    """Where each model's Abs Rel comes from (``protocols.evaluate_by_depth``), and the share
+    of its pixels at the network's near limit (``protocols.near_limit_share``), for the
+    ``disp`` and ``disp_mf`` of ``disparities``."""
+    out = {"edges": list(protocols.DEPTH_BINS)}
+    for model, key in (("single", "disp"), ("multi", "disp_mf")):
+      out[model] = {"bins": protocols.evaluate_by_depth(self.protocol, list(disps[key]), self.gts),
+                    "near_limit_share": protocols.near_limit_share(disps[key])}
+    return out
+
   def evaluate(self, variables: Mapping[str, Any]):
     """``({"single", "multi"}: accumulators, the disparities they score)``."""
     out = self.disparities(variables)
@@ -306,6 +317,25 @@ def plot_losses(workdir: str) -> None:
   visualize.plot_curves(os.path.join(workdir, PICTURES_DIR, "loss_curves.png"), curves)
 
 
+def format_by_depth(by_depth: Mapping[str, Any]) -> str:
+  """``TestSetEvaluator.by_depth`` as lines: per GT depth bin, its share of the pixels and each
+  model's Abs Rel there (contribution to the whole, share predicted too far)."""
+  lines = ["", "Abs Rel by ground-truth depth, with the whole image's median scaling "
+           "(contribution to the Abs Rel; share of the bin predicted too far):"]
+  for b, row in enumerate(by_depth["single"]["bins"]):
+    parts = []
+    for model in ("single", "multi"):
+      r = by_depth[model]["bins"][b]
+      parts.append(f"{model} {r['abs_rel']:.3f} ({r['contribution']:.3f}; {r['too_far']:.0%})")
+    lines.append(f"  {row['from']:g}-{row['to']:g} m, {row['share']:.0%} of the pixels: "
+                 + ", ".join(parts))
+  lines.append("  at the network's near limit (depth <= 1.01 x "
+               f"{protocols.NETWORK_MIN_DEPTH:g}): single "
+               f"{by_depth['single']['near_limit_share']:.1%}, multi "
+               f"{by_depth['multi']['near_limit_share']:.1%} of the pixels")
+  return "\n".join(lines)
+
+
 def format_table(summary: Mapping[str, Mapping[str, Any]]) -> str:
   """The final table (one row per model) of a ``results.json``-style summary."""
   lines = ["", f"{'model':<26}" + "".join(f"{k:>9}" for k in metrics_lib.METRIC_NAMES)]
@@ -389,9 +419,11 @@ def main(config: ml_collections.ConfigDict, workdir: str, reevaluate: bool = Fal
                          ("constant depth", constant)):
         results[f"{name}, {region}"] = evaluator.score(disp, region)
   summary = {name: acc.to_json() for name, acc in results.items()}
-  print(format_table(summary), flush=True)
+  by_depth = evaluator.by_depth(disps)
+  print(format_table(summary) + format_by_depth(by_depth), flush=True)
   if jax.process_index() == 0:
     metrics_lib.dump_json(summary, os.path.join(workdir, RESULTS_FILE))
+    metrics_lib.dump_json(by_depth, os.path.join(workdir, DEPTH_BINS_FILE))
     write_pictures(workdir, evaluator, disps, config.evals.num_vis)
     plot_losses(workdir)
   return summary

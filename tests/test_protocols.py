@@ -375,3 +375,44 @@ def test_bad_shapes():
   gt = np.zeros(NET, np.float32)
   gt[0, 0] = 5.0
   assert protocols.eval_folder(np.full(NET + (1,), 0.3), gt)["num_valid"] == 1
+
+
+def _disp_of_depth(depth):
+  """The sigmoid disparity whose network depth (``disp_to_depth``) is ``depth``."""
+  return (1.0 / depth - 1.0 / protocols.NETWORK_MAX_DEPTH) / (
+      1.0 / protocols.NETWORK_MIN_DEPTH - 1.0 / protocols.NETWORK_MAX_DEPTH)
+
+
+def test_evaluate_by_depth_parts_sum_to_the_abs_rel_and_are_hand_computed():
+  """Two 2x4 images at the network size (no resize): the bins split each image's error,
+  scaled by its whole median; their contributions sum to the split's Abs Rel."""
+  gt0 = np.array([[2.0, 4.0, 8.0, 16.0], [30.0, 50.0, 70.0, 90.0]], np.float32)  # 90: unscored
+  gt1 = np.array([[3.0, 6.0, 12.0, 24.0], [6.0, 12.0, 24.0, 48.0]], np.float32)
+  pred0 = np.array([[4.0, 4.0, 8.0, 16.0], [30.0, 25.0, 70.0, 5.0]], np.float32)  # ratio 1
+  pred1 = gt1 / 2  # ratio 2: exact after scaling
+  disps = [_disp_of_depth(p) for p in (pred0 / 10, pred1 / 10)]
+  rows = protocols.evaluate_by_depth("synthetic", disps, [gt0, gt1], edges=(0, 5, 40, 80))
+  whole = protocols.evaluate_split("synthetic", disps, [gt0, gt1]).means()["abs_rel"]
+  assert sum(r["contribution"] for r in rows) == pytest.approx(whole, rel=1e-5)
+  # Image 0 scores 7 pixels at ratio 30/30 = 1 (lower median of 2,4,8,16,30,50,70 is 16).
+  near, mid, far = rows
+  assert (near["from"], near["to"], far["to"]) == (0.0, 5.0, 80.0)
+  # near: image 0's 2 m pixel (error 1.0) and 4 m pixel (0); image 1's 3 m pixel (0).
+  assert near["abs_rel"] == pytest.approx(1.0 / 3, rel=1e-5)
+  assert near["too_far"] == pytest.approx(1.0 / 3)
+  assert near["share"] == pytest.approx((2 / 7 + 1 / 8) / 2)
+  assert near["contribution"] == pytest.approx((1.0 / 7 + 0.0) / 2, rel=1e-5)
+  # far (40-80 m): image 0's 50 (error 0.5) and 70 (0), image 1's 48 (0).
+  assert far["abs_rel"] == pytest.approx(0.5 / 3, rel=1e-5)
+  assert far["too_far"] == 0.0
+  assert far["num_images"] == 2 and mid["num_images"] == 2
+  with pytest.raises(ValueError, match="must increase"):
+    protocols.evaluate_by_depth("synthetic", disps, [gt0, gt1], edges=(0, 5, 5))
+  with pytest.raises(ValueError, match="uncropped"):
+    protocols.evaluate_by_depth("kitti_eigen", disps, [gt0, gt1])
+
+
+def test_near_limit_share_counts_the_saturated_pixels():
+  depth = np.array([[0.1, 0.1005, 0.102, 1.0]], np.float32)
+  assert protocols.near_limit_share(_disp_of_depth(depth)) == pytest.approx(0.5)
+  assert protocols.near_limit_share(_disp_of_depth(depth), tolerance=0.05) == pytest.approx(0.75)

@@ -111,5 +111,13 @@ def test_quick_robustness_run_writes_its_table(tmp_path):
   assert table["single-frame, static"]["num_images"] == table[
       "single-frame (trained)"]["num_images"]
   assert 0 < r["static_single"] < 10 and 0 < r["static_constant"] < 10
+  # Where the error comes from: the depth bins' contributions add up to the Abs Rel.
+  with open(run_dir / "depth_bins.json") as f:
+    by_depth = json.load(f)
+  for model, key in (("single", "single-frame (trained)"), ("multi", "multi-frame (trained)")):
+    parts = sum(b["contribution"] for b in by_depth[model]["bins"])
+    assert parts == pytest.approx(table[key]["metrics"]["abs_rel"], rel=1e-4)
+    assert 0 <= by_depth[model]["near_limit_share"] <= 1
+  assert "Abs Rel by ground-truth depth" in out.stdout
   for name in ("robustness.md", "robustness.png"):
     assert (tmp_path / "rb" / name).exists(), name

@@ -49,7 +49,8 @@ Each function returns ``{metric: value, "ratio": float or None, "num_valid":
 int}``, or None when no pixel is valid (possible with a region mask).
 """
 
-from typing import Any, Callable, Dict, Optional, Sequence, Tuple
+import math
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -407,3 +408,84 @@ def evaluate_split(protocol: str, pred_disps: Sequence, gts: Sequence,
     else:
       acc.add(res, index=i)
   return acc
+
+
+# Ground-truth depth bins (metres) of ``evaluate_by_depth``: they cover the protocols' valid range.
+DEPTH_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, KITTI_MAX_DEPTH)
+
+
+def evaluate_by_depth(protocol: str, pred_disps: Sequence, gts: Sequence,
+                      edges: Sequence[float] = DEPTH_BINS, **kwargs) -> List[Dict[str, Any]]:
+  """Where a split's Abs Rel comes from: one entry per ground-truth depth bin.
+
+  Bin ``[edges[b], edges[b + 1])`` is a region (``evaluate_split``) scored with each
+  image's whole-mask median ratio (``ratio_from="full"``), so the bins are parts of the
+  image's error, not each scaled on its own. Per image i, bin b has ``share = n_ib / n_i``
+  of its ``n_i`` scored pixels and contributes ``share · abs_rel_ib``; an entry's
+  ``share`` and ``contribution`` are those means over the split's images, and with edges
+  that cover the protocol's GT range (the default) the contributions sum to the split's
+  Abs Rel. ``abs_rel`` is the bin's Abs Rel over its pixels pooled across images, and
+  ``too_far`` the share of them predicted farther than the GT (after scaling): above ½
+  for bins whose depth the model compresses towards the median from below.
+
+  Args:
+    protocol: a ``PROTOCOLS`` name whose GT depths are the region's reference
+      (``synthetic``, ``folder``: GT at its native size; no crop).
+    pred_disps: N sigmoid disparities at the network size.
+    gts: N GT depth maps in metres.
+    edges: increasing bin edges in metres.
+    **kwargs: protocol options (``align_corners``).
+
+  Returns:
+    ``[{"from", "to", "share", "abs_rel", "too_far", "contribution", "num_images"}]``.
+  """
+  if protocol not in ("synthetic", "folder"):
+    raise ValueError(f"evaluate_by_depth scores the synthetic and folder protocols (uncropped "
+                     f"GT), got {protocol!r}")
+  edges = [float(e) for e in edges]
+  if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+    raise ValueError(f"depth bin edges must increase, got {edges}")
+  align_corners = kwargs.pop("align_corners", True)
+  if kwargs:
+    raise ValueError(f"evaluate_by_depth: unknown options {sorted(kwargs)}")
+  if len(pred_disps) != len(gts):
+    raise ValueError(f"{protocol}: {len(pred_disps)} predictions but {len(gts)} ground-truth maps")
+  nb = len(edges) - 1
+  share, contrib = np.zeros((len(gts), nb)), np.zeros((len(gts), nb))
+  err_sum, far_sum, count = np.zeros(nb), np.zeros(nb), np.zeros(nb)
+  images = np.zeros(nb, np.int64)
+  for i, (disp, gt) in enumerate(zip(pred_disps, gts)):
+    gt = _as_map(gt, "gt").astype(np.float32)
+    pred = _pred_depth_at(disp, gt.shape, align_corners)
+    mask = depth_range_mask(gt, KITTI_MIN_DEPTH, KITTI_MAX_DEPTH)
+    if not mask.any():
+      continue
+    ratio = metrics.median_ratio(gt[mask], pred[mask])
+    scaled = np.clip(pred * np.float32(ratio), np.float32(KITTI_MIN_DEPTH),
+                     np.float32(KITTI_MAX_DEPTH))
+    rel = np.abs(scaled - gt) / np.where(mask, gt, 1)
+    for b in range(nb):
+      m = mask & (gt >= edges[b]) & (gt < edges[b + 1])
+      n = int(m.sum())
+      if not n:
+        continue
+      share[i, b] = n / mask.sum()
+      contrib[i, b] = share[i, b] * float(np.mean(rel[m]))
+      err_sum[b] += float(np.sum(rel[m], dtype=np.float64))
+      far_sum[b] += float(np.sum(scaled[m] > gt[m]))
+      count[b] += n
+      images[b] += 1
+  return [{"from": edges[b], "to": edges[b + 1], "share": float(share[:, b].mean()),
+           "abs_rel": float(err_sum[b] / count[b]) if count[b] else math.nan,
+           "too_far": float(far_sum[b] / count[b]) if count[b] else math.nan,
+           "contribution": float(contrib[:, b].mean()), "num_images": int(images[b])}
+          for b in range(nb)]
+
+
+def near_limit_share(pred_disps, tolerance: float = 0.01) -> float:
+  """The share of network-size pixels whose depth (``disp_to_depth``, no scaling) is within
+  ``tolerance`` (relative) of the network's smallest depth ``NETWORK_MIN_DEPTH``: the
+  sigmoid saturated at the near end, where the depth can get no nearer and its gradient
+  vanishes."""
+  depth = disp_to_depth(np.asarray(pred_disps, np.float32))[1]
+  return float(np.mean(depth <= np.float32(NETWORK_MIN_DEPTH * (1 + tolerance))))
