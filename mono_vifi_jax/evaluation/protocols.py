@@ -425,8 +425,8 @@ def evaluate_by_depth(protocol: str, pred_disps: Sequence, gts: Sequence,
   ``share`` and ``contribution`` are those means over the split's images, and with edges
   that cover the protocol's GT range (the default) the contributions sum to the split's
   Abs Rel. ``abs_rel`` is the bin's Abs Rel over its pixels pooled across images, and
-  ``too_far`` the share of them predicted farther than the GT (after scaling): above ½
-  for bins whose depth the model compresses towards the median from below.
+  ``too_far`` the share of them predicted farther than the GT after scaling: near 1 in
+  the near bins and near 0 in the far ones of a model whose depth range is compressed.
 
   Args:
     protocol: a ``PROTOCOLS`` name whose GT depths are the region's reference
