@@ -233,6 +233,29 @@ def cityscapes_crop(cut_height: int, width: int) -> Tuple[slice, slice]:
 # Scoring
 # ----------------------------------------------------------------------------
 
+def scale_and_clamp(gt, pred, *, scale: Optional[float] = None,
+                    min_depth: Optional[float] = KITTI_MIN_DEPTH,
+                    max_depth: float = KITTI_MAX_DEPTH,
+                    ratio: Optional[float] = None) -> Tuple[np.ndarray, Optional[float]]:
+  """``score``'s prediction as it is scored: scaled (by ``scale``, else ``ratio``, else the
+  median ratio of the flat valid pixels) and clamped; returns ``(pred, ratio)``, ratio None
+  with a fixed scale."""
+  gt = np.asarray(gt, np.float32)
+  pred = np.asarray(pred, np.float32)
+  if scale is not None:
+    pred = pred * np.float32(scale)
+    ratio = None
+  else:
+    if ratio is None:
+      ratio = metrics.median_ratio(gt, pred)
+    pred = pred * np.float32(ratio)
+  if min_depth is None:
+    pred = np.minimum(pred, np.float32(max_depth))
+  else:
+    pred = np.clip(pred, np.float32(min_depth), np.float32(max_depth))
+  return pred, ratio
+
+
 def score(gt, pred, *, scale: Optional[float] = None, min_depth: Optional[float] = KITTI_MIN_DEPTH,
           max_depth: float = KITTI_MAX_DEPTH, log10: bool = False,
           ratio: Optional[float] = None) -> Dict[str, Any]:
@@ -250,18 +273,8 @@ def score(gt, pred, *, scale: Optional[float] = None, min_depth: Optional[float]
     the metrics plus ``ratio`` (None with a fixed scale) and ``num_valid``.
   """
   gt = np.asarray(gt, np.float32)
-  pred = np.asarray(pred, np.float32)
-  if scale is not None:
-    pred = pred * np.float32(scale)
-    ratio = None
-  else:
-    if ratio is None:
-      ratio = metrics.median_ratio(gt, pred)
-    pred = pred * np.float32(ratio)
-  if min_depth is None:
-    pred = np.minimum(pred, np.float32(max_depth))
-  else:
-    pred = np.clip(pred, np.float32(min_depth), np.float32(max_depth))
+  pred, ratio = scale_and_clamp(gt, pred, scale=scale, min_depth=min_depth,
+                                max_depth=max_depth, ratio=ratio)
   out = metrics.compute_depth_errors(gt, pred, log10=log10)
   out["ratio"] = ratio
   out["num_valid"] = int(gt.size)
@@ -357,10 +370,15 @@ def eval_make3d(pred_disp, gt, *, region=None, scale: Optional[float] = None,
 def eval_folder(pred_disp, gt, *, align_corners: bool = True, region=None,
                 scale: Optional[float] = None, ratio_from: str = "region") -> Result:
   """Synthetic test split / any folder with GT: mask ``1e-3 < gt < 80``, no crop."""
+  gt, pred, mask = _folder_maps(pred_disp, gt, align_corners)
+  return _score_masked(gt, pred, mask, region, ratio_from=ratio_from, scale=scale)
+
+
+def _folder_maps(pred_disp, gt, align_corners: bool):
+  """``eval_folder``'s ``(gt, pred depth, valid mask)``, all at the GT's size."""
   gt = _as_map(gt, "gt").astype(np.float32)
   pred = _pred_depth_at(pred_disp, gt.shape, align_corners)
-  mask = depth_range_mask(gt, KITTI_MIN_DEPTH, KITTI_MAX_DEPTH)
-  return _score_masked(gt, pred, mask, region, ratio_from=ratio_from, scale=scale)
+  return gt, pred, depth_range_mask(gt, KITTI_MIN_DEPTH, KITTI_MAX_DEPTH)
 
 
 PROTOCOLS: Dict[str, Callable[..., Result]] = {
@@ -455,21 +473,18 @@ def evaluate_by_depth(protocol: str, pred_disps: Sequence, gts: Sequence,
   err_sum, far_sum, count = np.zeros(nb), np.zeros(nb), np.zeros(nb)
   images = np.zeros(nb, np.int64)
   for i, (disp, gt) in enumerate(zip(pred_disps, gts)):
-    gt = _as_map(gt, "gt").astype(np.float32)
-    pred = _pred_depth_at(disp, gt.shape, align_corners)
-    mask = depth_range_mask(gt, KITTI_MIN_DEPTH, KITTI_MAX_DEPTH)
+    gt, pred, mask = _folder_maps(disp, gt, align_corners)
     if not mask.any():
       continue
-    ratio = metrics.median_ratio(gt[mask], pred[mask])
-    scaled = np.clip(pred * np.float32(ratio), np.float32(KITTI_MIN_DEPTH),
-                     np.float32(KITTI_MAX_DEPTH))
-    rel = np.abs(scaled - gt) / np.where(mask, gt, 1)
+    gt, pred = gt[mask], pred[mask]
+    scaled, _ = scale_and_clamp(gt, pred)  # as eval_folder scores it
+    rel = np.abs(scaled - gt) / gt
     for b in range(nb):
-      m = mask & (gt >= edges[b]) & (gt < edges[b + 1])
+      m = (gt >= edges[b]) & (gt < edges[b + 1])
       n = int(m.sum())
       if not n:
         continue
-      share[i, b] = n / mask.sum()
+      share[i, b] = n / gt.size
       contrib[i, b] = share[i, b] * float(np.mean(rel[m]))
       err_sum[b] += float(np.sum(rel[m], dtype=np.float64))
       far_sum[b] += float(np.sum(scaled[m] > gt[m]))
